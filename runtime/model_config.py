@@ -1,0 +1,85 @@
+"""The model configuration: one frozen dataclass, stored as a plain dict in checkpoints and manifests."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from runtime.errors import InputError
+
+TRACKING_CLASSES = ("car", "truck", "bus", "trailer", "motorcycle", "bicycle", "pedestrian")
+CAMERA_NAMES = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+BOX_CODE_SIZE = 10  # [cx, cy, cz, log w, log l, log h, sin yaw, cos yaw, vx, vy]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str
+    backbone_depth: int  # ResNet 18, 50 or 101
+    backbone_width: int  # channels of the stem and first stage (64 for the standard ResNet)
+    fpn_start_stage: int  # first ResNet stage (1..4) that feeds the FPN
+    fpn_levels: int  # L, extra levels come from stride-2 convs on the last output
+    embed_dims: int  # C
+    num_layers: int
+    num_queries: int  # Q
+    num_heads: int
+    ffn_dims: int
+    lmm_heads: int  # h blocks of d x d, d = C / h
+    image_height: int
+    image_width: int
+    num_cams: int = 6
+    num_classes: int = len(TRACKING_CLASSES)
+    pc_range: tuple[float, float, float, float, float, float] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+
+    @property
+    def lmm_head_dim(self) -> int:
+        return self.embed_dims // self.lmm_heads
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["pc_range"] = list(self.pc_range)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<config>") -> "ModelConfig":
+        if not isinstance(d, dict):
+            raise InputError(source, "config", "expected a mapping")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise InputError(source, f"config.{unknown[0]}", "unknown field")
+        missing = sorted(f.name for f in dataclasses.fields(cls)
+                         if f.name not in d and f.default is dataclasses.MISSING)
+        if missing:
+            raise InputError(source, f"config.{missing[0]}", "missing")
+        kw = dict(d)
+        if "pc_range" in kw:
+            if not (isinstance(kw["pc_range"], (list, tuple)) and len(kw["pc_range"]) == 6):
+                raise InputError(source, "config.pc_range", "expected 6 numbers")
+            kw["pc_range"] = tuple(float(x) for x in kw["pc_range"])
+        for f in dataclasses.fields(cls):
+            if f.name in kw and f.type in ("int", int) and not (isinstance(kw[f.name], int) and not isinstance(kw[f.name], bool)):
+                raise InputError(source, f"config.{f.name}", "expected an integer")
+        cfg = cls(**kw)
+        if cfg.embed_dims % cfg.lmm_heads or cfg.embed_dims % cfg.num_heads:
+            raise InputError(source, "config.embed_dims", "must be divisible by num_heads and lmm_heads")
+        return cfg
+
+
+PRESETS = {
+    # MUTR3D / STAR-Track as published: ResNet-101, FPN from stage 2 with 4 levels of 256, 6 layers, 300 queries.
+    "paper": ModelConfig(name="paper", backbone_depth=101, backbone_width=64, fpn_start_stage=2, fpn_levels=4,
+                         embed_dims=256, num_layers=6, num_queries=300, num_heads=8, ffn_dims=512, lmm_heads=8,
+                         image_height=900, image_width=1600),
+    # Small enough to train on 2 CPU cores: ResNet-18 layout at width 32, 192x352 input, FPN 3 x 128,
+    # 4 layers, 100 queries (measured 0.19 s a training step with bf16 autocast).
+    "tiny": ModelConfig(name="tiny", backbone_depth=18, backbone_width=32, fpn_start_stage=2, fpn_levels=3,
+                        embed_dims=128, num_layers=4, num_queries=100, num_heads=8, ffn_dims=256, lmm_heads=8,
+                        image_height=192, image_width=352),
+}
+
+
+def preset(name: str) -> ModelConfig:
+    if name not in PRESETS:
+        raise InputError("<command line>", "config", f"unknown preset {name!r}, expected one of {sorted(PRESETS)}")
+    return PRESETS[name]
