@@ -1,0 +1,203 @@
+"""The scene reader refuses every kind of bad input with an error naming the file and the field."""
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from runtime.errors import InputError
+from runtime.scene import Box, Camera, Frame, SceneWriter, load_image, read_scene
+
+CAMS = ("CAM_FRONT", "CAM_BACK")
+W, H = 32, 24
+
+
+def _write(root: Path, n_frames: int = 3) -> Path:
+    k = np.array([[20.0, 0, 16], [0, 20.0, 12], [0, 0, 1]])
+    cam_to_ego = np.array([[0, 0, 1, 1.5], [-1, 0, 0, 0], [0, -1, 0, 1.6], [0, 0, 0, 1.0]])
+    cameras = {c: Camera(c, W, H, k, cam_to_ego) for c in CAMS}
+    frames, ann = [], {}
+    with SceneWriter(root) as w:
+        for i in range(n_frames):
+            imgs = {c: w.write_image(f"img/{i}_{c}.png", np.full((H, W, 3), 10 * i, np.uint8)) for c in CAMS}
+            pose = np.eye(4)
+            pose[0, 3] = i
+            frames.append(Frame(f"tok{i}", 1_000_000 + 500_000 * i, pose, imgs))
+            ann[f"tok{i}"] = [Box("inst-a", "car", np.array([5.0 + i, 0, 0.8]), np.array([1.9, 4.6, 1.7]),
+                                  np.array([1.0, 0, 0, 0]), np.array([2.0, 0]), 100)]
+        w.set_scene("unit", cameras, frames)
+        w.set_annotations(ann)
+    return root
+
+
+@pytest.fixture
+def scene_dir(tmp_path):
+    return _write(tmp_path / "scene")
+
+
+def _edit(path: Path, fn):
+    data = json.loads(path.read_text())
+    fn(data)
+    path.write_text(json.dumps(data))
+
+
+def _expect(scene_dir, file: str, field: str, words: str):
+    with pytest.raises(InputError) as e:
+        read_scene(scene_dir)
+    assert e.value.file == str(scene_dir / file)
+    assert e.value.field == field
+    assert words in e.value.problem
+
+
+def test_valid_scene_round_trips(scene_dir):
+    s = read_scene(scene_dir)
+    assert s.name == "unit" and list(s.cameras) == list(CAMS)
+    assert [f.token for f in s.frames] == ["tok0", "tok1", "tok2"]
+    assert s.frames[2].ego_to_world[0, 3] == 2.0
+    box = s.annotations["tok1"][0]
+    assert box.instance == "inst-a" and box.translation.tolist() == [6.0, 0, 0.8] and box.num_pts == 100
+    assert load_image(s, s.frames[1], "CAM_BACK")[0, 0].tolist() == [10, 10, 10]
+
+
+def test_writer_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "half"
+    with pytest.raises(RuntimeError):
+        with SceneWriter(target) as w:
+            w.write_image("a.png", np.zeros((4, 4, 3), np.uint8))
+            raise RuntimeError("crash")
+    assert not target.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_unknown_format_version(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d.update(format="startrack.scene/2"))
+    _expect(scene_dir, "scene.json", "format", "unknown format 'startrack.scene/2'")
+
+
+def test_invalid_json(scene_dir):
+    (scene_dir / "scene.json").write_text("{\"format\": ")
+    _expect(scene_dir, "scene.json", "json", "invalid JSON")
+
+
+def test_missing_field(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d["frames"][1].pop("ego_to_world"))
+    _expect(scene_dir, "scene.json", "frames[1].ego_to_world", "missing")
+
+
+def test_wrong_type(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d["cameras"]["CAM_FRONT"].update(width="32"))
+    _expect(scene_dir, "scene.json", "cameras.CAM_FRONT.width", "expected an integer")
+
+
+def test_unknown_field(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d["frames"][0].update(speed=3))
+    _expect(scene_dir, "scene.json", "frames[0].speed", "unknown field")
+
+
+def test_nan_pose(scene_dir):
+    text = (scene_dir / "scene.json").read_text()
+    data = json.loads(text)
+    data["frames"][2]["ego_to_world"][0][3] = float("nan")
+    (scene_dir / "scene.json").write_text(json.dumps(data))  # json writes NaN, which Python's reader accepts
+    _expect(scene_dir, "scene.json", "frames[2].ego_to_world", "NaN")
+
+
+def test_non_orthonormal_rotation(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d["frames"][0]["ego_to_world"][0].__setitem__(0, 2.0))
+    _expect(scene_dir, "scene.json", "frames[0].ego_to_world", "orthonormal")
+
+
+def test_reflection_is_refused(scene_dir):
+    def flip(d):
+        d["cameras"]["CAM_BACK"]["cam_to_ego"][0][2] = -1  # det -1: a mirror, not a rotation
+    _edit(scene_dir / "scene.json", flip)
+    _expect(scene_dir, "scene.json", "cameras.CAM_BACK.cam_to_ego", "determinant +1")
+
+
+def test_bad_intrinsics(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d["cameras"]["CAM_FRONT"]["intrinsic"][0].__setitem__(0, -5))
+    _expect(scene_dir, "scene.json", "cameras.CAM_FRONT.intrinsic", "focal lengths")
+    _edit(scene_dir / "scene.json", lambda d: d["cameras"]["CAM_FRONT"]["intrinsic"][0].__setitem__(0, 20))
+    _edit(scene_dir / "scene.json", lambda d: d["cameras"]["CAM_FRONT"]["intrinsic"][0].__setitem__(2, 500))
+    _expect(scene_dir, "scene.json", "cameras.CAM_FRONT.intrinsic", "principal point")
+
+
+def test_timestamps_must_increase(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d["frames"][2].update(timestamp_us=d["frames"][1]["timestamp_us"]))
+    _expect(scene_dir, "scene.json", "frames[2].timestamp_us", "increase strictly")
+
+
+def test_duplicate_token(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d["frames"][1].update(token="tok0"))
+    _expect(scene_dir, "scene.json", "frames[1].token", "duplicate")
+
+
+def test_missing_image(scene_dir):
+    (scene_dir / "img" / "1_CAM_BACK.png").unlink()
+    _expect(scene_dir, "scene.json", "frames[1].images.CAM_BACK", "not found")
+
+
+def test_corrupt_image(scene_dir):
+    (scene_dir / "img" / "0_CAM_FRONT.png").write_bytes(b"\x89PNG\r\n garbage")
+    with pytest.raises(InputError) as e:
+        read_scene(scene_dir)
+    assert e.value.file == str(scene_dir / "img" / "0_CAM_FRONT.png")
+    assert e.value.field == "frames[tok0].images.CAM_FRONT" and "does not decode" in e.value.problem
+    read_scene(scene_dir, check_images=False)  # existence only; the decode error then comes at load time
+
+
+def test_image_of_wrong_size(scene_dir):
+    cv2.imwrite(str(scene_dir / "img" / "2_CAM_FRONT.png"), np.zeros((H, W + 1, 3), np.uint8))
+    with pytest.raises(InputError) as e:
+        read_scene(scene_dir)
+    assert "33x24" in e.value.problem and "32x24" in e.value.problem
+
+
+def test_path_leaving_scene_directory(scene_dir, tmp_path):
+    shutil.copy(scene_dir / "img" / "0_CAM_FRONT.png", tmp_path / "outside.png")
+    _edit(scene_dir / "scene.json", lambda d: d["frames"][0]["images"].update(CAM_FRONT="../outside.png"))
+    _expect(scene_dir, "scene.json", "frames[0].images.CAM_FRONT", "leaves the scene directory")
+
+
+def test_absolute_image_path(scene_dir):
+    _edit(scene_dir / "scene.json",
+          lambda d: d["frames"][0]["images"].update(CAM_FRONT=str(scene_dir / "img" / "0_CAM_FRONT.png")))
+    _expect(scene_dir, "scene.json", "frames[0].images.CAM_FRONT", "absolute path")
+
+
+def test_cameras_differ_between_frames(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d["frames"][1]["images"].pop("CAM_BACK"))
+    _expect(scene_dir, "scene.json", "frames[1].images", "missing ['CAM_BACK']")
+
+
+def test_annotation_unknown_frame(scene_dir):
+    _edit(scene_dir / "annotations.json", lambda d: d["frames"].update(nope=[]))
+    _expect(scene_dir, "annotations.json", "frames.nope", "not in scene.json")
+
+
+def test_annotation_unknown_class(scene_dir):
+    _edit(scene_dir / "annotations.json", lambda d: d["frames"]["tok1"][0].update(category="tram"))
+    _expect(scene_dir, "annotations.json", "frames.tok1[0].category", "unknown class 'tram'")
+
+
+def test_annotation_bad_quaternion(scene_dir):
+    _edit(scene_dir / "annotations.json", lambda d: d["frames"]["tok0"][0].update(rotation=[2, 0, 0, 0]))
+    _expect(scene_dir, "annotations.json", "frames.tok0[0].rotation", "norm")
+
+
+def test_annotation_format_version(scene_dir):
+    _edit(scene_dir / "annotations.json", lambda d: d.update(format="startrack.annotations/9"))
+    _expect(scene_dir, "annotations.json", "format", "unknown format")
+
+
+def test_annotation_negative_points(scene_dir):
+    _edit(scene_dir / "annotations.json", lambda d: d["frames"]["tok2"][0].update(num_pts=-1))
+    _expect(scene_dir, "annotations.json", "frames.tok2[0].num_pts", ">= 0")
+
+
+def test_not_a_directory(tmp_path):
+    with pytest.raises(InputError) as e:
+        read_scene(tmp_path / "missing")
+    assert e.value.field == "directory"
