@@ -1,0 +1,41 @@
+"""`startrack track`: the tracker loop on the eager torch model (the reference the ONNX runtime is compared to)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from runtime.commands import user_errors
+from runtime.errors import InputError
+from runtime.scene import read_scene
+from runtime.submission import write_submission
+from runtime.track_scene import track_scene
+from runtime.tracker import TrackerThresholds
+
+
+@click.command("track")
+@click.option("--ckpt", required=True, help="Checkpoint (.pt) written by `startrack init` or `startrack train`.")
+@click.option("--scene", "scene_dir", required=True, help="Scene directory (startrack.scene/1).")
+@click.option("--out", required=True, help="Output: nuScenes tracking submission JSON.")
+@click.option("--birth", type=float, default=TrackerThresholds.birth, show_default=True,
+              help="Score at which a fresh query becomes a track.")
+@click.option("--keep", type=float, default=TrackerThresholds.keep, show_default=True,
+              help="Score below which a track counts a miss; tracks at or above it are written.")
+@click.option("--max-misses", type=int, default=TrackerThresholds.max_misses, show_default=True,
+              help="Consecutive misses after which a track is removed.")
+@user_errors
+def track(ckpt: str, scene_dir: str, out: str, birth: float, keep: float, max_misses: int):
+    """Track one scene with the eager model and write the boxes in the world frame."""
+    thresholds = TrackerThresholds.from_dict({"birth": birth, "keep": keep, "max_misses": max_misses},
+                                             source="<command line>")
+    scene = read_scene(scene_dir)  # validate the cheap input before torch starts
+    if not Path(ckpt).is_file():
+        raise InputError(ckpt, "file", "checkpoint not found")
+    from startrack_model.checkpoint import load_checkpoint
+    from startrack_model.eager_graphs import EagerGraphs
+
+    model, _, _ = load_checkpoint(ckpt)
+    results = track_scene(EagerGraphs(model), scene, thresholds)
+    write_submission(out, results)
+    click.echo(f"wrote {sum(map(len, results.values()))} boxes over {len(results)} frames to {out}", err=True)

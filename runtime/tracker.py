@@ -1,0 +1,205 @@
+"""The tracker loop over the four graphs (runtime.graphs): predict -> decode -> update -> emit.
+
+The track table is numpy state owned by one Tracker; the lifecycle is MUTR3D's (DESIGN.md "Inference lifecycle").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.special import expit
+
+from runtime.errors import InputError
+from runtime.geometry import (boxes_ego_to_world, ego_motion, move_reference_points, object_motion, rigid_to_9d,
+                              yaw_to_quat)
+from runtime.graphs import DecoderOutput, Graphs, feature_names
+from runtime.model_config import TRACKING_CLASSES
+from runtime.submission import MAX_BOXES_PER_FRAME
+
+# recorder(graph name, inputs by ONNX input name, outputs by ONNX output name), called after every graph call
+Recorder = Callable[[str, dict, dict], None]
+
+
+@dataclass(frozen=True)
+class TrackerThresholds:
+    """MUTR3D's lifecycle constants; copied into the ONNX manifest."""
+
+    birth: float = 0.4  # a fresh query at or above this score becomes a track; a track at or above it resets misses
+    keep: float = 0.35  # a track below this counts a miss; tracks at or above it are emitted
+    max_misses: int = 5  # a track is removed when it has missed this many frames in a row
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<thresholds>") -> "TrackerThresholds":
+        if not isinstance(d, dict):
+            raise InputError(source, "thresholds", "expected a mapping")
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise InputError(source, f"thresholds.{unknown[0]}", "unknown field")
+        for name in ("birth", "keep"):
+            v = d.get(name, getattr(cls, name))
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+                raise InputError(source, f"thresholds.{name}", f"expected a score in [0, 1], got {v!r}")
+        v = d.get("max_misses", cls.max_misses)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise InputError(source, "thresholds.max_misses", f"expected an integer >= 1, got {v!r}")
+        return cls(birth=float(d.get("birth", cls.birth)), keep=float(d.get("keep", cls.keep)),
+                   max_misses=int(d.get("max_misses", cls.max_misses)))
+
+
+@dataclass(frozen=True)
+class TrackTable:
+    """One row per track, all arrays of length T; boxes and reference points are in the current ego frame."""
+
+    query: np.ndarray  # [T, C] float32, latent track query
+    ref: np.ndarray  # [T, 3] float32, reference point normalised over pc_range
+    box: np.ndarray  # [T, 10] float32, decoded box code (runtime.graphs.DecoderOutput.boxes)
+    score: np.ndarray  # [T] float32, max sigmoid over classes
+    label: np.ndarray  # [T] int64, argmax class
+    id: np.ndarray  # [T] int64, tracking id
+    misses: np.ndarray  # [T] int64, consecutive frames below `keep`
+
+    @classmethod
+    def empty(cls, channels: int) -> "TrackTable":
+        return cls(np.zeros((0, channels), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 10), np.float32),
+                   np.zeros(0, np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
+
+    def __len__(self) -> int:
+        return len(self.id)
+
+    def select(self, mask: np.ndarray) -> "TrackTable":
+        return TrackTable(*(getattr(self, f.name)[mask] for f in dataclasses.fields(self)))
+
+    def concat(self, other: "TrackTable") -> "TrackTable":
+        return TrackTable(*(np.concatenate([getattr(self, f.name), getattr(other, f.name)])
+                            for f in dataclasses.fields(self)))
+
+
+def decoded_to_world(box: np.ndarray, ego_to_world: np.ndarray):
+    """Box codes [N, 10] in the ego frame -> world (centre [N, 3], size [N, 3] w l h, yaw [N], velocity [N, 2])."""
+    box = np.asarray(box, dtype=np.float64)
+    yaw = np.arctan2(box[:, 6], box[:, 7])
+    center, yaw, velocity = boxes_ego_to_world(ego_to_world, box[:, :3], yaw, box[:, 8:10])
+    return center, np.exp(box[:, 3:6]), yaw, velocity
+
+
+def submission_boxes(tracks: TrackTable, ego_to_world: np.ndarray, sample_token: str) -> list[dict]:
+    """Track rows -> nuScenes tracking submission boxes in the world frame."""
+    center, size, yaw, velocity = decoded_to_world(tracks.box, ego_to_world)
+    quat = yaw_to_quat(yaw)  # [N, 4]
+    return [{"sample_token": sample_token,
+             "translation": [float(x) for x in center[i]],
+             "size": [float(x) for x in size[i]],
+             "rotation": [float(x) for x in quat[i]],
+             "velocity": [float(x) for x in velocity[i]],
+             "tracking_id": str(int(tracks.id[i])),
+             "tracking_name": TRACKING_CLASSES[int(tracks.label[i])],
+             "tracking_score": float(tracks.score[i])}
+            for i in range(len(tracks))]
+
+
+class Tracker:
+    """Owns the track table, the id counter and the previous pose; `step` runs one frame."""
+
+    def __init__(self, graphs: Graphs, thresholds: TrackerThresholds = TrackerThresholds(),
+                 recorder: Recorder | None = None):
+        self.graphs = graphs
+        self.thresholds = thresholds
+        self.recorder = recorder
+        self.num_queries = int(graphs.config["num_queries"])
+        self.pc_range = tuple(graphs.config["pc_range"])
+        self.tracks = TrackTable.empty(int(graphs.config["embed_dims"]))
+        self.next_id = 0
+        self.prev_ego_to_world: np.ndarray | None = None
+        self.prev_timestamp_us: int | None = None
+
+    def step(self, images: np.ndarray, ego_to_img: np.ndarray, ego_to_world: np.ndarray, timestamp_us: int,
+             sample_token: str = "") -> list[dict]:
+        """images uint8 [V, H, W, 3] RGB, ego_to_img [V, 4, 4], ego_to_world [4, 4] -> emitted world boxes."""
+        self.predict(ego_to_world, timestamp_us)
+        out = self.decode(images, ego_to_img)
+        self.update(out)
+        return self.emit(ego_to_world, sample_token)
+
+    def predict(self, ego_to_world: np.ndarray, timestamp_us: int) -> None:
+        """Carry the tracks into this frame: geometric motion of the reference points (paper Eq. 3), the LMM
+        with the object transform then the ego transform (Eq. 4), then the track embedding."""
+        ego_to_world = np.asarray(ego_to_world, dtype=np.float64)
+        prev_pose, prev_time = self.prev_ego_to_world, self.prev_timestamp_us
+        self.prev_ego_to_world, self.prev_timestamp_us = ego_to_world, int(timestamp_us)
+        tracks = self.tracks
+        if len(tracks) == 0:
+            return  # some ONNX graphs fail at size 0, and there is nothing to move
+        dt = (int(timestamp_us) - prev_time) * 1e-6
+        object_tf = object_motion(tracks.box[:, 8:10], dt)  # [T, 4, 4], T_{e'_t <- e_t}
+        ego_tf = ego_motion(prev_pose, ego_to_world)  # [4, 4], T_{e_{t+1} <- e'_t}
+        ref = move_reference_points(tracks.ref, object_tf, ego_tf, self.pc_range)
+        query = self._lmm(tracks.query, rigid_to_9d(object_tf))
+        query = self._lmm(query, np.broadcast_to(rigid_to_9d(ego_tf), (len(tracks), 9)))  # [T, 9]
+        query = self._track_embedding(query)
+        self.tracks = dataclasses.replace(tracks, query=query, ref=ref.astype(np.float32))
+
+    def decode(self, images: np.ndarray, ego_to_img: np.ndarray) -> DecoderOutput:
+        """Backbone then decoder over the Q detection queries and the T carried tracks."""
+        images = np.ascontiguousarray(images, dtype=np.uint8)
+        feats = self.graphs.backbone(images)
+        names = feature_names(len(feats))
+        self._record("backbone", {"images": images}, dict(zip(names, feats)))
+        inputs = {"ego_to_img": np.ascontiguousarray(ego_to_img, dtype=np.float32),
+                  "track_query": np.ascontiguousarray(self.tracks.query, dtype=np.float32),
+                  "track_ref": np.ascontiguousarray(self.tracks.ref, dtype=np.float32)}
+        out = self.graphs.decoder(feats, inputs["ego_to_img"], inputs["track_query"], inputs["track_ref"])
+        self._record("decoder", {**dict(zip(names, feats)), **inputs},
+                     {f.name: getattr(out, f.name) for f in dataclasses.fields(out)})
+        assert len(out.query) == self.num_queries + len(self.tracks), (len(out.query), len(self.tracks))
+        return out
+
+    def update(self, out: DecoderOutput) -> None:
+        """MUTR3D lifecycle: misses below `keep`, reset at `birth`, removal at `max_misses`, births at `birth`.
+        Every surviving track takes the decoder's new query, reference point and box for its row."""
+        th, q = self.thresholds, self.num_queries
+        logits = np.asarray(out.logits)
+        score = expit(logits.max(axis=1)).astype(np.float32)  # [N], sigmoid is monotonic
+        label = logits.argmax(axis=1).astype(np.int64)  # [N]
+
+        def rows(sel, ids, misses):
+            return TrackTable(out.query[sel], out.ref[sel], out.boxes[sel], score[sel], label[sel], ids, misses)
+
+        track_score = score[q:]
+        misses = np.where(track_score >= th.birth, 0, self.tracks.misses + (track_score < th.keep))
+        carried = rows(slice(q, None), self.tracks.id, misses.astype(np.int64))
+        carried = carried.select(carried.misses < th.max_misses)
+
+        born = np.flatnonzero(score[:q] >= th.birth)
+        ids = np.arange(self.next_id, self.next_id + len(born), dtype=np.int64)
+        self.next_id += len(born)
+        self.tracks = carried.concat(rows(born, ids, np.zeros(len(born), np.int64)))
+
+    def emit(self, ego_to_world: np.ndarray, sample_token: str = "") -> list[dict]:
+        """Tracks scoring at least `keep`, highest first, at most 500, as world-frame submission boxes."""
+        shown = np.flatnonzero(self.tracks.score >= self.thresholds.keep)
+        shown = shown[np.argsort(-self.tracks.score[shown], kind="stable")][:MAX_BOXES_PER_FRAME]
+        return submission_boxes(self.tracks.select(shown), ego_to_world, sample_token)
+
+    def _lmm(self, query: np.ndarray, transform: np.ndarray) -> np.ndarray:
+        inputs = {"query": np.ascontiguousarray(query, dtype=np.float32),
+                  "transform": np.ascontiguousarray(transform, dtype=np.float32)}
+        moved = self.graphs.lmm(inputs["query"], inputs["transform"])
+        self._record("lmm", inputs, {"moved_query": moved})
+        return moved
+
+    def _track_embedding(self, query: np.ndarray) -> np.ndarray:
+        inputs = {"query": np.ascontiguousarray(query, dtype=np.float32)}
+        embedded = self.graphs.track_embedding(inputs["query"])
+        self._record("track_embedding", inputs, {"embedded_query": embedded})
+        return embedded
+
+    def _record(self, graph: str, inputs: dict, outputs: dict) -> None:
+        if self.recorder is not None:
+            self.recorder(graph, inputs, outputs)

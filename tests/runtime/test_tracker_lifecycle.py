@@ -1,0 +1,169 @@
+"""Tracker lifecycle on a scripted fake backend (fake_graphs.py): exact ids, emissions and world positions."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime import geometry as g
+from runtime.errors import InputError
+from runtime.tracker import MAX_BOXES_PER_FRAME, Tracker, TrackerThresholds
+
+sys.path.insert(0, str(Path(__file__).parent))  # tests/ has no __init__.py: find the helper under any import mode
+import fake_graphs as fake  # noqa: E402
+
+CAR = fake.ScriptedObject(position=(15.0, 4.0, 0.8), velocity=(3.0, 0.5), yaw=0.2)
+
+
+def run(graphs, tracker=None, recorder=None):
+    tracker = tracker or Tracker(graphs, TrackerThresholds(), recorder=recorder)
+    return [tracker.step(*graphs.step_inputs(f), sample_token=f"tok{f}") for f in range(graphs.frames)]
+
+
+def ids(emitted):
+    return [[b["tracking_id"] for b in frame] for frame in emitted]
+
+
+def visible_except(hidden, frames, score=0.9):
+    return [{} if f in hidden else {0: score} for f in range(frames)]
+
+
+def test_one_object_at_constant_velocity_keeps_one_id_in_world_frame():
+    graphs = fake.ScriptedGraphs([CAR], [{0: 0.9}] * 20)
+    emitted = run(graphs)
+    assert ids(emitted) == [["0"]] * 20
+    for f, (box,) in enumerate(emitted):
+        assert box["sample_token"] == f"tok{f}"
+        np.testing.assert_allclose(box["translation"], CAR.world_at(graphs.time_s(f)), atol=1e-4)
+        np.testing.assert_allclose(box["velocity"], CAR.velocity, atol=1e-5)
+        np.testing.assert_allclose(box["size"], CAR.size, rtol=1e-5)
+        np.testing.assert_allclose(box["rotation"], g.yaw_to_quat(CAR.yaw), atol=1e-5)
+        assert box["tracking_name"] == "car"
+        assert box["tracking_score"] == pytest.approx(0.9, abs=1e-6)
+    assert set(emitted[0][0]) == {"sample_token", "translation", "size", "rotation", "velocity",
+                                  "tracking_id", "tracking_name", "tracking_score"}
+
+
+def test_predicted_reference_point_lands_on_the_object_in_the_new_ego_frame():
+    # constant velocity + ego motion: the geometric prediction (paper Eq. 3) is exact
+    graphs = fake.ScriptedGraphs([CAR], [{0: 0.9}] * 10)
+    run(graphs)
+    for f, objs, ref in graphs.track_inputs[1:]:
+        assert objs.tolist() == [0]
+        centre, _, _ = graphs.object_in_ego(0, f)
+        np.testing.assert_allclose(g.denormalize_points(ref[0], graphs.config["pc_range"]), centre, atol=1e-4)
+
+
+@pytest.mark.parametrize("hidden_frames", [1, 3, 4])
+def test_object_hidden_briefly_keeps_its_id(hidden_frames):
+    hidden = set(range(5, 5 + hidden_frames))
+    emitted = run(fake.ScriptedGraphs([CAR], visible_except(hidden, 15)))
+    assert ids(emitted) == [[] if f in hidden else ["0"] for f in range(15)]
+
+
+@pytest.mark.parametrize("hidden_frames", [5, 6])
+def test_object_hidden_for_max_misses_comes_back_with_a_new_id(hidden_frames):
+    hidden = set(range(5, 5 + hidden_frames))
+    emitted = run(fake.ScriptedGraphs([CAR], visible_except(hidden, 15)))
+    assert ids(emitted) == [[] if f in hidden else ["0"] if f < 5 else ["1"] for f in range(15)]
+
+
+def test_score_between_keep_and_birth_is_emitted_but_neither_misses_nor_resets():
+    scores = [0.9, 0.3, 0.3, 0.3, 0.3, 0.37, 0.37, 0.3, 0.9]  # 4 misses, 2 neutral frames, the 5th miss
+    emitted = run(fake.ScriptedGraphs([CAR], [{0: s} for s in scores]))
+    assert ids(emitted) == [["0"], [], [], [], [], ["0"], ["0"], [], ["1"]]
+    scores = [0.9, 0.3, 0.3, 0.3, 0.3, 0.45, 0.3, 0.3, 0.3, 0.3, 0.9]  # 0.45 >= birth resets the misses
+    emitted = run(fake.ScriptedGraphs([CAR], [{0: s} for s in scores]))
+    assert ids(emitted) == [["0"], [], [], [], [], ["0"], [], [], [], [], ["0"]]
+
+
+def test_fresh_query_below_birth_is_not_born():
+    emitted = run(fake.ScriptedGraphs([CAR], [{0: 0.39}] * 5))
+    assert ids(emitted) == [[]] * 5
+
+
+def test_two_crossing_objects_keep_their_ids():
+    north = fake.ScriptedObject(position=(20.0, -10.0, 0.5), velocity=(0.0, 2.0), yaw=np.pi / 2)
+    south = fake.ScriptedObject(position=(20.0, 10.0, 0.5), velocity=(0.0, -2.0), yaw=-np.pi / 2, label=6)
+    graphs = fake.ScriptedGraphs([north, south], [{0: 0.8, 1: 0.9}] * 20)
+    emitted = run(graphs)
+    for f, frame in enumerate(emitted):
+        by_id = {b["tracking_id"]: b for b in frame}
+        assert sorted(by_id) == ["0", "1"]
+        np.testing.assert_allclose(by_id["0"]["translation"], north.world_at(graphs.time_s(f)), atol=1e-4)
+        np.testing.assert_allclose(by_id["1"]["translation"], south.world_at(graphs.time_s(f)), atol=1e-4)
+        assert (by_id["0"]["tracking_name"], by_id["1"]["tracking_name"]) == ("car", "pedestrian")
+        assert [b["tracking_id"] for b in frame] == ["1", "0"]  # highest score first
+    assert graphs.time_s(9) < 5.0 < graphs.time_s(10)  # their paths cross at t = 5 s, mid-scene
+
+
+def test_empty_scene_gives_empty_lists_and_no_motion_model_calls():
+    calls = []
+    emitted = run(fake.ScriptedGraphs([], [{}] * 6), recorder=lambda name, i, o: calls.append(name))
+    assert emitted == [[]] * 6
+    assert calls == ["backbone", "decoder"] * 6
+
+
+def test_lmm_runs_object_motion_then_ego_motion():
+    calls = []
+    graphs = fake.ScriptedGraphs([CAR], [{0: 0.9}] * 4)
+    run(graphs, recorder=lambda name, inputs, outputs: calls.append((name, inputs, outputs)))
+    assert [c[0] for c in calls] == ["backbone", "decoder"] + ["lmm", "lmm", "track_embedding",
+                                                               "backbone", "decoder"] * 3
+    for f in (1, 2, 3):
+        first, second, embed = calls[2 + 5 * (f - 1): 5 + 5 * (f - 1)]
+        dt = graphs.time_s(f) - graphs.time_s(f - 1)
+        _, _, velocity = graphs.object_in_ego(0, f - 1)  # decoded in the previous ego frame
+        np.testing.assert_allclose(first[1]["transform"], [[1, 0, 0, 0, 1, 0, *(velocity * dt), 0]], atol=1e-6)
+        ego = g.rigid_to_9d(g.ego_motion(graphs.ego_poses[f - 1], graphs.ego_poses[f]))
+        np.testing.assert_allclose(second[1]["transform"], [ego], atol=1e-6)
+        np.testing.assert_array_equal(second[1]["query"], first[2]["moved_query"])  # chained, not parallel
+        np.testing.assert_array_equal(embed[1]["query"], second[2]["moved_query"])
+
+
+def test_id_counter_belongs_to_the_tracker_instance():
+    graphs = fake.ScriptedGraphs([CAR], visible_except(set(range(3, 9)), 12))
+    first = run(graphs)
+    assert ids(first)[-1] == ["1"]
+    assert ids(run(graphs)) == ids(first)  # a fresh Tracker starts at 0 again
+    other = Tracker(graphs)
+    assert other.step(*graphs.step_inputs(0))[0]["tracking_id"] == "0"
+
+
+def test_at_most_500_boxes_a_frame_highest_scores_first():
+    n = 600
+    objects = [fake.ScriptedObject(position=(-45.0 + 3 * (i % 30), -40.0 + 4 * (i // 30), 0.0), velocity=(0.0, 0.0),
+                                   label=i % 7) for i in range(n)]
+    scores = {i: 0.45 + 0.5 * i / n for i in range(n)}
+    graphs = fake.ScriptedGraphs(objects, [scores, scores], num_queries=n + 8)
+    tracker = Tracker(graphs)
+    for f in range(2):
+        emitted = tracker.step(*graphs.step_inputs(f))
+        assert len(emitted) == MAX_BOXES_PER_FRAME
+        assert len(tracker.tracks) == n
+        assert [b["tracking_id"] for b in emitted] == [str(i) for i in range(n - 1, n - 1 - MAX_BOXES_PER_FRAME, -1)]
+
+
+def test_track_table_arrays_stay_equal_length():
+    graphs = fake.ScriptedGraphs([CAR, CAR], [{0: 0.9, 1: 0.9}, {0: 0.9}, {0: 0.9}] + [{}] * 5)
+    tracker = Tracker(graphs)
+    for f in range(graphs.frames):
+        tracker.step(*graphs.step_inputs(f))
+        t = tracker.tracks
+        lengths = {len(t.query), len(t.ref), len(t.box), len(t.score), len(t.label), len(t.id), len(t.misses)}
+        assert lengths == {len(t)}
+    assert len(tracker.tracks) == 0  # both missed 5 frames in a row by the end (object 1 from frame 1)
+
+
+def test_thresholds_round_trip_and_validation():
+    th = TrackerThresholds()
+    assert th.to_dict() == {"birth": 0.4, "keep": 0.35, "max_misses": 5}
+    assert TrackerThresholds.from_dict(th.to_dict()) == th
+    assert TrackerThresholds.from_dict({"keep": 0.2}) == TrackerThresholds(keep=0.2)
+    for bad, field in [({"birth": 1.5}, "thresholds.birth"), ({"keep": "x"}, "thresholds.keep"),
+                       ({"max_misses": 0}, "thresholds.max_misses"), ({"max_misses": 2.0}, "thresholds.max_misses"),
+                       ({"other": 1}, "thresholds.other")]:
+        with pytest.raises(InputError) as e:
+            TrackerThresholds.from_dict(bad)
+        assert e.value.field == field
