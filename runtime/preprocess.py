@@ -8,11 +8,16 @@ import numpy as np
 
 from runtime.errors import InputError
 from runtime.geometry import invert_transform
+from runtime.model_config import CAMERA_NAMES
 from runtime.scene import Camera, Frame, Scene, load_image
 
 
 def camera_order(scene: Scene) -> list[str]:
-    """The camera order the model sees: the scene's file order (index v of images and ego_to_img)."""
+    """The camera order the model sees (index v of images and ego_to_img). The model weights its samples per
+    camera, so a nuScenes rig is always fed in CAMERA_NAMES order whatever order scene.json lists it in;
+    any other rig keeps the file's order."""
+    if set(scene.cameras) == set(CAMERA_NAMES):
+        return list(CAMERA_NAMES)
     return list(scene.cameras)
 
 

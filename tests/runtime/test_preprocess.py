@@ -1,5 +1,7 @@
 """Preprocessing: intrinsics scaling by hand, projection invariance under resizing, image layout and order."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -92,13 +94,22 @@ def test_preprocess_frame_layout(tmp_path):
     assert camera_order(scene) == list(CAMERA_NAMES)
 
 
-def test_preprocess_follows_the_scene_camera_order(tmp_path):
-    cams = six_cameras()[::-1]
+def test_a_nuscenes_rig_is_fed_in_canonical_order_whatever_the_file_order(tmp_path):
+    cams = six_cameras()[::-1]  # scene.json lists CAM_BACK_RIGHT first
     scene = write_scene(tmp_path / "s", cams, [[(v, v, v) for v in range(6)]])
     images, proj = preprocess_frame(scene, scene.frames[0], CONFIG)
-    assert camera_order(scene) == list(CAMERA_NAMES)[::-1]
+    assert list(scene.cameras) == list(CAMERA_NAMES)[::-1]
+    assert camera_order(scene) == list(CAMERA_NAMES)
+    np.testing.assert_array_equal(images[:, 0, 0, 0], np.arange(6)[::-1])
+    np.testing.assert_allclose(proj[0], ego_to_img(cams[5], 32, 16), rtol=1e-6)
+
+
+def test_another_rig_keeps_the_file_order(tmp_path):
+    cams = [dataclasses.replace(c, name=f"C{5 - v}") for v, c in enumerate(six_cameras())]
+    scene = write_scene(tmp_path / "s", cams, [[(v, v, v) for v in range(6)]])
+    images, _ = preprocess_frame(scene, scene.frames[0], CONFIG)
+    assert camera_order(scene) == ["C5", "C4", "C3", "C2", "C1", "C0"]
     np.testing.assert_array_equal(images[:, 0, 0, 0], np.arange(6))
-    np.testing.assert_allclose(proj[0], ego_to_img(cams[0], 32, 16), rtol=1e-6)
 
 
 def test_preprocess_refuses_wrong_camera_count(tmp_path):
