@@ -68,8 +68,10 @@ class ModelConfig:
 
 PRESETS = {
     # MUTR3D / STAR-Track as published: ResNet-101, FPN from stage 2 with 4 levels of 256, 6 layers, 300 queries.
+    # ffn_dims 2048 (DETR3D has 512) stands in for what this model leaves out (DCN, MUTR3D's query interaction
+    # and memory bank) so the count lands near the paper's 62M: 60.2M here, 54.3M with 512.
     "paper": ModelConfig(name="paper", backbone_depth=101, backbone_width=64, fpn_start_stage=2, fpn_levels=4,
-                         embed_dims=256, num_layers=6, num_queries=300, num_heads=8, ffn_dims=512, lmm_heads=8,
+                         embed_dims=256, num_layers=6, num_queries=300, num_heads=8, ffn_dims=2048, lmm_heads=8,
                          image_height=900, image_width=1600),
     # Small enough to train on 2 CPU cores: ResNet-18 layout at width 32, 192x352 input, FPN 3 x 128,
     # 4 layers, 100 queries (measured 0.19 s a training step with bf16 autocast).

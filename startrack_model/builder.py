@@ -1,0 +1,71 @@
+"""build_model: the one place that reads a ModelConfig and turns it into keyword arguments for the modules."""
+
+from __future__ import annotations
+
+from runtime.errors import InputError
+from runtime.model_config import BOX_CODE_SIZE, ModelConfig
+from startrack_model.backbone import RESNET_LAYOUTS, ImageNormalizer, ResNet
+from startrack_model.decoder import Decoder, DecoderLayer
+from startrack_model.feature_sampling import Detr3DCrossAttention
+from startrack_model.fpn import FPN
+from startrack_model.heads import PredictionHeads
+from startrack_model.lmm import LatentMotionModel
+from startrack_model.model import StarTrack
+from startrack_model.queries import QueryGenerator
+from startrack_model.track_embedding import TrackEmbedding
+
+DROPOUT = 0.1  # DETR3D's; inactive in eval and in every exported graph
+
+
+def validate_config(cfg: ModelConfig, source: str = "<config>") -> None:
+    """Refuse values the modules cannot be built from, naming the field."""
+    def bad(field: str, problem: str) -> InputError:
+        return InputError(source, f"config.{field}", problem)
+
+    if cfg.backbone_depth not in RESNET_LAYOUTS:
+        raise bad("backbone_depth", f"expected one of {sorted(RESNET_LAYOUTS)}")
+    if not 1 <= cfg.fpn_start_stage <= 4:
+        raise bad("fpn_start_stage", "expected 1..4")
+    for field in ("backbone_width", "fpn_levels", "embed_dims", "num_layers", "num_queries", "num_heads",
+                  "ffn_dims", "lmm_heads", "num_cams", "num_classes"):
+        if getattr(cfg, field) < 1:
+            raise bad(field, "expected a positive integer")
+    if cfg.image_height < 32 or cfg.image_width < 32:
+        raise bad("image_height" if cfg.image_height < 32 else "image_width", "expected at least 32 pixels")
+    if cfg.embed_dims % cfg.num_heads or cfg.embed_dims % cfg.lmm_heads:
+        raise bad("embed_dims", "must be divisible by num_heads and lmm_heads")
+    if any(not cfg.pc_range[i] < cfg.pc_range[i + 3] for i in range(3)):
+        raise bad("pc_range", "expected [x_min, y_min, z_min, x_max, y_max, z_max] with min < max")
+
+
+def build_model(cfg: ModelConfig, source: str = "<config>") -> StarTrack:
+    """A freshly initialised StarTrack (torch's global RNG decides the weights: seed it first)."""
+    validate_config(cfg, source)
+    c = cfg.embed_dims
+    stages_available = 5 - cfg.fpn_start_stage
+    stages_used = min(cfg.fpn_levels, stages_available)
+    backbone = ResNet(depth=cfg.backbone_depth, base_width=cfg.backbone_width,
+                      num_stages=cfg.fpn_start_stage - 1 + stages_used)
+    fpn = FPN(in_channels=backbone.out_channels[cfg.fpn_start_stage - 1:], out_channels=c, num_outs=cfg.fpn_levels)
+    layers = [
+        DecoderLayer(embed_dims=c, num_heads=cfg.num_heads, ffn_dims=cfg.ffn_dims, dropout=DROPOUT,
+                     cross_attn=Detr3DCrossAttention(embed_dims=c, num_cams=cfg.num_cams, num_levels=cfg.fpn_levels,
+                                                     pc_range=cfg.pc_range, image_width=cfg.image_width,
+                                                     image_height=cfg.image_height, dropout=DROPOUT))
+        for _ in range(cfg.num_layers)
+    ]
+    heads = [PredictionHeads(embed_dims=c, num_classes=cfg.num_classes, pc_range=cfg.pc_range,
+                             code_size=BOX_CODE_SIZE) for _ in range(cfg.num_layers)]
+    model = StarTrack(
+        normalizer=ImageNormalizer(), backbone=backbone, fpn=fpn, fpn_start_stage=cfg.fpn_start_stage,
+        queries=QueryGenerator(num_queries=cfg.num_queries, embed_dims=c),
+        decoder=Decoder(layers=layers, heads=heads),
+        lmm=LatentMotionModel(embed_dims=c, num_heads=cfg.lmm_heads, hidden_dims=c),
+        track_embedding=TrackEmbedding(embed_dims=c, ffn_dims=cfg.ffn_dims),
+    )
+    model.config = cfg
+    return model
+
+
+def count_parameters(model) -> int:
+    return sum(p.numel() for p in model.parameters())

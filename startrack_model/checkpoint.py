@@ -1,0 +1,108 @@
+"""Checkpoints: {"format", "config", "model", "meta"} saved atomically, loaded only with weights_only=True
+and validated field by field, so a crafted file is refused before any of it is trusted."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from pathlib import Path
+
+import torch
+
+from runtime.atomic_io import write_bytes_atomic
+from runtime.errors import InputError
+from runtime.model_config import ModelConfig
+from startrack_model.builder import build_model
+from startrack_model.model import StarTrack
+
+CHECKPOINT_FORMAT = "startrack.checkpoint/1"
+_KEYS = {"format", "config", "model", "meta"}
+_OPTIONAL_KEYS = {"train"}  # optimiser/scheduler state for --resume, left to the trainer
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def save_checkpoint(path: str | Path, model: StarTrack, cfg: ModelConfig, meta: dict | None = None,
+                    train: dict | None = None) -> None:
+    """Write atomically: a crash leaves either the old file or the new one. Serialised in memory first so
+    the zip's record prefix is always "archive" (not the temp name): same weights, same bytes, same sha256."""
+    obj = {"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(),
+           "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+           "meta": dict(meta or {})}
+    if train is not None:
+        obj["train"] = train
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    # Never write a file that load_checkpoint would refuse (e.g. meta holding a non-plain object).
+    buf.seek(0)
+    torch.load(buf, weights_only=True, map_location="cpu")
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The validated checkpoint dict with "config" as a ModelConfig; raises InputError naming file and field."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "file", "not found (expected a startrack checkpoint)")
+    try:
+        obj = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # noqa: BLE001 - any failure here means the bytes are not a checkpoint we trust
+        raise InputError(path, "file", f"not a weights-only checkpoint ({type(e).__name__})") from None
+    if not isinstance(obj, dict):
+        raise InputError(path, "file", "not a weights-only checkpoint (expected a mapping at the top level)")
+    if obj.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(path, "format", f"expected {CHECKPOINT_FORMAT!r}, got {obj.get('format')!r}")
+    missing = sorted(_KEYS - set(obj))
+    if missing:
+        raise InputError(path, missing[0], "missing")
+    unknown = sorted(set(obj) - _KEYS - _OPTIONAL_KEYS)
+    if unknown:
+        raise InputError(path, unknown[0], "unknown field")
+    if not isinstance(obj["meta"], dict):
+        raise InputError(path, "meta", "expected a mapping")
+    try:
+        cfg = ModelConfig.from_dict(obj["config"], source=str(path))
+    except (TypeError, ValueError) as e:
+        raise InputError(path, "config", f"invalid ({e})") from None
+    state = obj["model"]
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                              for k, v in state.items()):
+        raise InputError(path, "model", "expected a mapping of parameter names to tensors")
+    return dict(obj, config=cfg)
+
+
+def _check_state(path: Path, cfg: ModelConfig, state: dict) -> None:
+    # The expected shapes come from a model on the meta device: no memory, so a crafted config cannot
+    # make us allocate before the file is known to match it.
+    with torch.device("meta"):
+        expected = build_model(cfg, source=str(path)).state_dict()
+    for key in sorted(expected.keys() - state.keys()):
+        raise InputError(path, f"model.{key}", "missing")
+    for key in sorted(state.keys() - expected.keys()):
+        raise InputError(path, f"model.{key}", "unexpected key for this config")
+    for key, ref in expected.items():
+        got = state[key]
+        if got.shape != ref.shape:
+            raise InputError(path, f"model.{key}", f"expected shape {list(ref.shape)}, got {list(got.shape)}")
+        if got.dtype != ref.dtype:
+            raise InputError(path, f"model.{key}", f"expected dtype {ref.dtype}, got {got.dtype}")
+        if got.is_floating_point() and not bool(torch.isfinite(got).all()):
+            raise InputError(path, f"model.{key}", "contains NaN or inf")
+
+
+def load_checkpoint(path: str | Path) -> tuple[StarTrack, ModelConfig, str]:
+    """-> (model in eval mode on CPU, its config, sha256 of the file)."""
+    path = Path(path)
+    digest = sha256_file(path) if path.is_file() else ""
+    obj = read_checkpoint(path)
+    cfg = obj["config"]
+    _check_state(path, cfg, obj["model"])
+    model = build_model(cfg, source=str(path))
+    model.load_state_dict(obj["model"], strict=True)
+    return model.eval(), cfg, digest

@@ -1,0 +1,110 @@
+"""The DETR3D/MUTR3D transformer decoder: self-attention, DETR3D cross-attention, FFN, each with add & LayerNorm,
+and per-layer reference refinement through the layer's prediction heads."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from startrack_model.feature_sampling import Detr3DCrossAttention
+from startrack_model.heads import PredictionHeads
+
+
+class MultiHeadSelfAttention(nn.Module):
+    """q = k = content + pos, v = content (DETR). Explicit matmul/softmax rather than nn.MultiheadAttention,
+    whose eval fast path takes a different kernel than the one the exported graph runs."""
+
+    def __init__(self, *, embed_dims: int, num_heads: int, dropout: float = 0.1):
+        super().__init__()
+        assert embed_dims % num_heads == 0
+        self.num_heads = num_heads
+        self.head_dims = embed_dims // num_heads
+        self.q_proj = nn.Linear(embed_dims, embed_dims)
+        self.k_proj = nn.Linear(embed_dims, embed_dims)
+        self.v_proj = nn.Linear(embed_dims, embed_dims)
+        self.out_proj = nn.Linear(embed_dims, embed_dims)
+        self.dropout = nn.Dropout(dropout)
+        for lin in (self.q_proj, self.k_proj, self.v_proj, self.out_proj):
+            nn.init.xavier_uniform_(lin.weight)
+            nn.init.zeros_(lin.bias)
+
+    def _split(self, x: torch.Tensor) -> torch.Tensor:
+        return x.reshape(x.shape[0], self.num_heads, self.head_dims).transpose(0, 1)  # [h, N, d]
+
+    def forward(self, query: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """query, pos [N, C] -> attended values [N, C] (before the residual add)."""
+        n = query.shape[0]
+        qk = query + pos
+        q = self._split(self.q_proj(qk)) * (1.0 / math.sqrt(self.head_dims))
+        k = self._split(self.k_proj(qk))
+        v = self._split(self.v_proj(query))
+        attn = torch.softmax(q @ k.transpose(1, 2), dim=-1)  # [h, N, N]
+        out = (attn @ v).transpose(0, 1).reshape(n, self.num_heads * self.head_dims)  # [N, C]
+        return self.dropout(self.out_proj(out))
+
+
+class DecoderLayers(NamedTuple):
+    """Every layer's outputs, stacked on a leading D axis (training supervises all of them)."""
+
+    query: torch.Tensor  # [D, N, C]
+    ref: torch.Tensor  # [D, N, 3], refined reference points in [0, 1]
+    logits: torch.Tensor  # [D, N, K]
+    boxes: torch.Tensor  # [D, N, 10]
+
+
+class DecoderLayer(nn.Module):
+    """self_attn -> norm -> cross_attn -> norm -> ffn -> norm (post-norm, DETR3D's operation_order)."""
+
+    def __init__(self, *, embed_dims: int, num_heads: int, ffn_dims: int, cross_attn: Detr3DCrossAttention,
+                 dropout: float = 0.1):
+        super().__init__()
+        self.self_attn = MultiHeadSelfAttention(embed_dims=embed_dims, num_heads=num_heads, dropout=dropout)
+        self.norm1 = nn.LayerNorm(embed_dims)
+        self.cross_attn = cross_attn
+        self.norm2 = nn.LayerNorm(embed_dims)
+        self.ffn = nn.Sequential(nn.Linear(embed_dims, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                 nn.Linear(ffn_dims, embed_dims), nn.Dropout(dropout))
+        self.norm3 = nn.LayerNorm(embed_dims)
+
+    def forward(self, query: torch.Tensor, pos: torch.Tensor, ref: torch.Tensor, feats: list[torch.Tensor],
+                ego_to_img: torch.Tensor) -> torch.Tensor:
+        """query, pos [N, C], ref [N, 3] -> query [N, C]."""
+        query = self.norm1(query + self.self_attn(query, pos))
+        query = self.norm2(query + self.cross_attn(query, pos, ref, feats, ego_to_img))
+        return self.norm3(query + self.ffn(query))
+
+
+class Decoder(nn.Module):
+    """Runs the layers; after each, its heads refine the reference point, which is detached before the next
+    layer (DETR3D with_box_refine: gradients reach each layer's delta, not the chain of earlier refs)."""
+
+    def __init__(self, *, layers: list[DecoderLayer], heads: list[PredictionHeads]):
+        super().__init__()
+        assert len(layers) == len(heads) >= 1
+        self.layers = nn.ModuleList(layers)
+        self.heads = nn.ModuleList(heads)
+
+    def forward(self, query: torch.Tensor, pos: torch.Tensor, ref: torch.Tensor, feats: list[torch.Tensor],
+                ego_to_img: torch.Tensor) -> DecoderLayers:
+        """query, pos [N, C], ref [N, 3] (initial), feats L x [V, C, H_l, W_l], ego_to_img [V, 4, 4]."""
+        outs: list[tuple[torch.Tensor, ...]] = []
+        for layer, heads in zip(self.layers, self.heads):
+            query = layer(query, pos, ref, feats, ego_to_img)
+            new_ref, boxes = heads.regress(query, ref)
+            outs.append((query, new_ref, heads.classify(query), boxes))
+            ref = new_ref.detach()
+        return DecoderLayers(*(torch.stack(x, dim=0) for x in zip(*outs)))
+
+    def forward_final(self, query: torch.Tensor, pos: torch.Tensor, ref: torch.Tensor, feats: list[torch.Tensor],
+                      ego_to_img: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """As forward, but classifies only after the last layer (the inference graph): query [N, C],
+        ref [N, 3], logits [N, K], boxes [N, 10]."""
+        for layer, heads in zip(self.layers[:-1], self.heads[:-1]):
+            query = layer(query, pos, ref, feats, ego_to_img)
+            ref = heads.regress(query, ref)[0]
+        query = self.layers[-1](query, pos, ref, feats, ego_to_img)
+        ref, boxes = self.heads[-1].regress(query, ref)
+        return query, ref, self.heads[-1].classify(query), boxes
