@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -294,6 +295,14 @@ class SceneWriter:
         target = self._tmp / rel_path
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_bytes(buf.tobytes())
+        return rel_path
+
+    def copy_image(self, rel_path: str, src_path: str | Path) -> str:
+        """Copy an already-encoded JPEG/PNG byte for byte (re-encoding a JPEG would lose quality)."""
+        assert Path(rel_path).suffix.lower() in IMAGE_SUFFIXES, rel_path
+        target = self._tmp / rel_path
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src_path, target)
         return rel_path
 
     def set_scene(self, name: str, cameras: dict, frames: list) -> None:

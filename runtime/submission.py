@@ -1,0 +1,152 @@
+"""The nuScenes tracking submission: writing it, reading it, and refusing anything the official evaluator
+would reject or silently mis-score (a `num_pts` field, a missing frame, more than 500 boxes a frame)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from runtime.atomic_io import write_json_atomic
+from runtime.errors import InputError
+from runtime.model_config import TRACKING_CLASSES
+
+BOX_KEYS = ("sample_token", "translation", "size", "rotation", "velocity",
+            "tracking_id", "tracking_name", "tracking_score")
+META_KEYS = ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")
+DEFAULT_META = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False}
+MAX_BOXES_PER_FRAME = 500  # tracking_nips_2019's max_boxes_per_sample
+QUATERNION_NORM_TOL = 1e-3
+_VECTOR_LENGTHS = {"translation": 3, "size": 3, "rotation": 4, "velocity": 2}
+
+# The devkit reads `num_pts` from predictions too and then drops every box whose value is 0,
+# so a tracker that copies its visibility proxy in gets scored as if it had emitted nothing.
+_NUM_PTS_PROBLEM = ("not part of the tracking format: the nuScenes devkit filters predictions on it "
+                    "(num_pts == 0 boxes are dropped), which can silently zero AMOTA; remove it")
+
+
+def write_submission(path: str | Path, results: Mapping[str, Iterable[Mapping]], meta: dict | None = None) -> dict:
+    """Validate and write {"meta", "results"} atomically; numpy arrays and scalars become plain JSON numbers.
+
+    Returns the plain object that was written."""
+    obj = {"meta": dict(DEFAULT_META if meta is None else meta),
+           "results": {str(token): [_plain_box(b) for b in boxes] for token, boxes in results.items()}}
+    validate_submission(obj, path)
+    write_json_atomic(path, obj)
+    return obj
+
+
+def read_submission(path: str | Path, expected_tokens: Iterable[str] | None = None) -> dict:
+    """Load and validate a submission file; raises InputError naming the file and the field."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "<file>", "not found")
+    try:
+        obj = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(path, "<file>", f"not valid JSON ({e})") from None
+    validate_submission(obj, path, expected_tokens)
+    return obj
+
+
+def validate_submission(obj, source: str | Path, expected_tokens: Iterable[str] | None = None) -> None:
+    """Check `obj` against the nuScenes tracking submission format.
+
+    expected_tokens: when given, every one of them must be a key of results and no other key may be."""
+    if not isinstance(obj, dict):
+        raise InputError(source, "<root>", "expected a JSON object with 'meta' and 'results'")
+    for key in obj:
+        if key not in ("meta", "results"):
+            raise InputError(source, key, "unknown field, expected only 'meta' and 'results'")
+    _validate_meta(obj.get("meta"), source)
+    results = obj.get("results")
+    if not isinstance(results, dict):
+        raise InputError(source, "results", "missing or not an object mapping frame token -> list of boxes")
+    if expected_tokens is not None:
+        expected = list(expected_tokens)
+        expected_set = set(expected)
+        for token in expected:
+            if token not in results:
+                raise InputError(source, f"results.{token}", "frame missing: every frame token must be present "
+                                                             "(an empty list where nothing is tracked)")
+        for token in results:
+            if token not in expected_set:
+                raise InputError(source, f"results.{token}", "unknown frame token (not a frame of these scenes)")
+    for token, boxes in results.items():
+        where = f"results.{token}"
+        if not isinstance(boxes, list):
+            raise InputError(source, where, "expected a list of boxes")
+        if len(boxes) > MAX_BOXES_PER_FRAME:
+            raise InputError(source, where, f"{len(boxes)} boxes, at most {MAX_BOXES_PER_FRAME} a frame allowed")
+        ids = set()
+        for i, box in enumerate(boxes):
+            _validate_box(box, token, source, f"{where}[{i}]")
+            if box["tracking_id"] in ids:
+                raise InputError(source, f"{where}[{i}].tracking_id",
+                                 f"{box['tracking_id']!r} appears twice in this frame")
+            ids.add(box["tracking_id"])
+
+
+def _validate_meta(meta, source) -> None:
+    if not isinstance(meta, dict):
+        raise InputError(source, "meta", "missing or not an object")
+    for key in META_KEYS:
+        if not isinstance(meta.get(key), bool):
+            raise InputError(source, f"meta.{key}", "missing or not a boolean")
+
+
+def _validate_box(box, token: str, source, where: str) -> None:
+    if not isinstance(box, dict):
+        raise InputError(source, where, "expected an object")
+    for key in box:
+        if key == "num_pts":
+            raise InputError(source, f"{where}.num_pts", _NUM_PTS_PROBLEM)
+        if key not in BOX_KEYS:
+            raise InputError(source, f"{where}.{key}", f"unknown field, a box has exactly {list(BOX_KEYS)}")
+    for key in BOX_KEYS:
+        if key not in box:
+            raise InputError(source, f"{where}.{key}", "missing")
+    if box["sample_token"] != token:
+        raise InputError(source, f"{where}.sample_token",
+                         f"{box['sample_token']!r} does not match the frame token {token!r} it is listed under")
+    for key, n in _VECTOR_LENGTHS.items():
+        v = box[key]
+        if not (isinstance(v, list) and len(v) == n and all(_is_number(x) for x in v)):
+            raise InputError(source, f"{where}.{key}", f"expected a list of {n} numbers")
+        if not all(math.isfinite(x) for x in v):
+            raise InputError(source, f"{where}.{key}", f"not finite: {v}")
+    if not all(x > 0 for x in box["size"]):
+        raise InputError(source, f"{where}.size", f"every extent must be > 0, got {box['size']}")
+    norm = math.sqrt(sum(x * x for x in box["rotation"]))
+    if abs(norm - 1.0) > QUATERNION_NORM_TOL:
+        raise InputError(source, f"{where}.rotation",
+                         f"not a unit quaternion [qw, qx, qy, qz]: norm {norm:.6g}")
+    if not isinstance(box["tracking_id"], str) or not box["tracking_id"]:
+        raise InputError(source, f"{where}.tracking_id", "expected a non-empty string")
+    if box["tracking_name"] not in TRACKING_CLASSES:
+        raise InputError(source, f"{where}.tracking_name",
+                         f"{box['tracking_name']!r} is not one of {list(TRACKING_CLASSES)}")
+    score = box["tracking_score"]
+    if not _is_number(score) or not math.isfinite(score) or not 0.0 <= score <= 1.0:
+        raise InputError(source, f"{where}.tracking_score", f"expected a finite number in [0, 1], got {score!r}")
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _plain_box(box: Mapping) -> dict:
+    """Numpy arrays and scalars -> lists and Python numbers; other keys pass through for the validator to judge."""
+    out = {}
+    for key, value in box.items():
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        elif isinstance(value, (list, tuple)):
+            value = [v.item() if isinstance(v, np.generic) else v for v in value]
+        elif isinstance(value, np.generic):
+            value = value.item()
+        out[key] = value
+    return out
