@@ -13,6 +13,7 @@ from runtime.cli import main
 from runtime.errors import InputError
 from runtime.evaluate import evaluate, find_scene_dirs, format_metrics_table, load_scenes
 from runtime.geometry import make_transform, yaw_to_matrix, yaw_to_quat
+from runtime.ground_truth import ground_truth_results
 from runtime.scene import Box, Camera, Frame, SceneWriter
 from runtime.submission import write_submission
 
@@ -58,15 +59,7 @@ def scenes_dir(tmp_path_factory):
 
 def _ground_truth_tracks(scenes_dir) -> dict:
     """Every annotation copied verbatim as a prediction, with its instance as tracking id."""
-    results = {}
-    for scene in load_scenes([scenes_dir]):
-        for fr in scene.frames:
-            results[fr.token] = [{"sample_token": fr.token, "translation": b.translation.tolist(),
-                                  "size": b.size.tolist(), "rotation": b.rotation.tolist(),
-                                  "velocity": b.velocity.tolist(), "tracking_id": b.instance,
-                                  "tracking_name": b.category, "tracking_score": 0.9}
-                                 for b in scene.annotations[fr.token]]
-    return results
+    return ground_truth_results(load_scenes([scenes_dir]), include_hidden=True, score=0.9)
 
 
 def _score(tmp_path, results: dict, scenes_dir, **kw) -> dict:
@@ -107,7 +100,7 @@ def test_ground_truth_without_points_is_not_scored(tmp_path):
     _make_scene(tmp_path / "hidden", "hidden", 0, objects, num_pts={"car-hidden": 0})
     results = _ground_truth_tracks(tmp_path / "hidden")
     for token in results:
-        results[token] = [b for b in results[token] if b["tracking_id"] != "car-hidden"]
+        results[token] = [b for b in results[token] if b["tracking_id"] != "hidden/car-hidden"]
     m = _score(tmp_path, results, tmp_path / "hidden")
     assert m["label_metrics"]["gt"]["car"] == 2 * N_FRAMES
     assert m["label_metrics"]["recall"]["car"] == 1.0
@@ -120,7 +113,7 @@ def test_k_fresh_ids_give_k_id_switches(tmp_path, scenes_dir, k):
     events = [("scene-0", "car-a", 2), ("scene-1", "ped-b", 3), ("scene-0", "truck-a", 4)][:k]
     for scene, inst, start in events:
         for f in range(start, N_FRAMES):
-            _set_id(results, f"{scene}-{f}", inst, f"{inst}-reborn")
+            _set_id(results, f"{scene}-{f}", f"{scene}/{inst}", f"{inst}-reborn")
     assert _score(tmp_path, results, scenes_dir)["ids"] == k
 
 
@@ -132,9 +125,9 @@ def test_k_swaps_of_two_tracks_give_2k_id_switches(tmp_path, scenes_dir, k):
     events = [("scene-0", "car-a", "car-b", 2), ("scene-1", "ped-a", "ped-b", 4)][:k]
     for scene, a, b, start in events:
         for f in range(start, N_FRAMES):
-            _set_id(results, f"{scene}-{f}", a, "tmp")
-            _set_id(results, f"{scene}-{f}", b, a)
-            _set_id(results, f"{scene}-{f}", "tmp", b)
+            _set_id(results, f"{scene}-{f}", f"{scene}/{a}", "tmp")
+            _set_id(results, f"{scene}-{f}", f"{scene}/{b}", f"{scene}/{a}")
+            _set_id(results, f"{scene}-{f}", "tmp", f"{scene}/{b}")
     assert _score(tmp_path, results, scenes_dir)["ids"] == 2 * k
 
 
@@ -142,7 +135,7 @@ def test_dropping_a_track_lowers_recall(tmp_path, scenes_dir):
     full = _score(tmp_path, _ground_truth_tracks(scenes_dir), scenes_dir)
     results = _ground_truth_tracks(scenes_dir)
     for f in range(N_FRAMES):
-        results[f"scene-1-{f}"] = [b for b in results[f"scene-1-{f}"] if b["tracking_id"] != "car-c"]
+        results[f"scene-1-{f}"] = [b for b in results[f"scene-1-{f}"] if b["tracking_id"] != "scene-1/car-c"]
     dropped = _score(tmp_path, results, scenes_dir)
     assert dropped["label_metrics"]["recall"]["car"] < full["label_metrics"]["recall"]["car"]
     assert dropped["recall"] < full["recall"]
