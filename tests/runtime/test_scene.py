@@ -201,3 +201,14 @@ def test_not_a_directory(tmp_path):
     with pytest.raises(InputError) as e:
         read_scene(tmp_path / "missing")
     assert e.value.field == "directory"
+
+
+def test_atomic_outputs_get_ordinary_permissions(tmp_path):
+    import os
+    from runtime.atomic_io import write_json_atomic
+    write_json_atomic(tmp_path / "a.json", {"x": 1})
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o666 & ~mask
+    scene = _write(tmp_path / "s", n_frames=1)
+    assert scene.stat().st_mode & 0o777 == 0o777 & ~mask
