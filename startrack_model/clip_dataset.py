@@ -1,0 +1,107 @@
+"""Training clips: runs of consecutive frames of annotated scenes, each frame with its graph inputs (the same
+preprocessing as inference) and its ground truth as box codes in that frame's ego frame."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from runtime.errors import InputError
+from runtime.geometry import boxes_world_to_ego, quat_to_yaw
+from runtime.model_config import BOX_CODE_SIZE, TRACKING_CLASSES, ModelConfig
+from runtime.preprocess import preprocess_frame
+from runtime.scene import Box, Scene, read_scene
+
+
+@dataclass(frozen=True)
+class FrameTargets:
+    """The objects the model should find in one frame, rows in annotation order."""
+
+    boxes: np.ndarray  # [M, 10] float32 [cx, cy, cz, log w, log l, log h, sin, cos, vx, vy], ego frame, metres
+    labels: np.ndarray  # [M] int64 index into TRACKING_CLASSES
+    instances: tuple[str, ...]  # [M] annotation instance tokens: what a track query keeps across frames
+
+    def __len__(self) -> int:
+        return len(self.instances)
+
+
+@dataclass(frozen=True)
+class ClipFrame:
+    images: np.ndarray  # [V, H, W, 3] uint8 RGB at the model's input size
+    ego_to_img: np.ndarray  # [V, 4, 4] float32
+    ego_to_world: np.ndarray  # [4, 4] float64
+    timestamp_us: int
+    targets: FrameTargets
+
+
+def frame_targets(boxes: list[Box], ego_to_world: np.ndarray, pc_range) -> FrameTargets:
+    """World-frame annotations -> ego-frame box codes. Kept: boxes with points (num_pts > 0, what a camera can
+    see) whose centre lies strictly inside pc_range in x, y and z (the only centres the sigmoid head can reach)."""
+    visible = [b for b in boxes if b.num_pts > 0]
+    if not visible:
+        return FrameTargets(np.zeros((0, BOX_CODE_SIZE), np.float32), np.zeros(0, np.int64), ())
+    center = np.stack([b.translation for b in visible])  # [M, 3]
+    yaw = quat_to_yaw(np.stack([b.rotation for b in visible]))  # [M]
+    velocity = np.stack([b.velocity for b in visible])  # [M, 2]
+    center, yaw, velocity = boxes_world_to_ego(ego_to_world, center, yaw, velocity)
+    size = np.stack([b.size for b in visible])  # [M, 3] w, l, h
+    code = np.concatenate([center, np.log(size), np.sin(yaw)[:, None], np.cos(yaw)[:, None], velocity],
+                          axis=1)  # [M, 10]
+    lo, hi = np.asarray(pc_range[:3]), np.asarray(pc_range[3:])
+    keep = np.all((center > lo) & (center < hi), axis=1)
+    labels = np.array([TRACKING_CLASSES.index(b.category) for b in visible], dtype=np.int64)
+    return FrameTargets(code[keep].astype(np.float32), labels[keep],
+                        tuple(b.instance for b, k in zip(visible, keep) if k))
+
+
+def find_scenes(data: str | Path) -> list[Path]:
+    """DIR itself when it is a scene directory, else its sub-directories holding scene.json, sorted by name."""
+    data = Path(data)
+    if not data.is_dir():
+        raise InputError(data, "--data", "not a directory")
+    if (data / "scene.json").is_file():
+        return [data]
+    found = sorted(p for p in data.iterdir() if (p / "scene.json").is_file())
+    if not found:
+        raise InputError(data, "--data", "no scene directories (<name>/scene.json) found")
+    return found
+
+
+def load_training_scenes(data: str | Path) -> list[Scene]:
+    """Every scene under `data`, validated; each must carry annotations. Images are decoded when a clip is read."""
+    scenes = [read_scene(p, check_images=False) for p in find_scenes(data)]
+    for s in scenes:
+        if s.annotations is None:
+            raise InputError(s.root / "annotations.json", "file", "not found (training needs ground truth)")
+    return scenes
+
+
+class ClipDataset:
+    """Every window of clip_len consecutive frames of every scene (stride 1); item i -> [ClipFrame] * clip_len."""
+
+    def __init__(self, scenes: list[Scene], config: ModelConfig, clip_len: int = 3):
+        assert clip_len >= 1
+        self.scenes = scenes
+        self.config = config
+        self.config_dict = config.to_dict()
+        self.clip_len = clip_len
+        self.clips = [(si, start) for si, s in enumerate(scenes) for start in range(len(s.frames) - clip_len + 1)]
+        if not self.clips:
+            longest = max(len(s.frames) for s in scenes)
+            raise InputError(scenes[0].root, "frames",
+                             f"no scene has {clip_len} frames for a clip (the longest has {longest})")
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def frame(self, scene: Scene, k: int) -> ClipFrame:
+        fr = scene.frames[k]
+        images, ego_to_img = preprocess_frame(scene, fr, self.config_dict)
+        targets = frame_targets(scene.annotations.get(fr.token, []), fr.ego_to_world, self.config.pc_range)
+        return ClipFrame(images, ego_to_img, np.asarray(fr.ego_to_world, np.float64), int(fr.timestamp_us), targets)
+
+    def __getitem__(self, i: int) -> list[ClipFrame]:
+        si, start = self.clips[i]
+        return [self.frame(self.scenes[si], k) for k in range(start, start + self.clip_len)]

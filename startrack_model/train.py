@@ -1,0 +1,362 @@
+"""Training on 3-frame clips (paper Sec. IV-A, MUTR3D's ClipMatcher): tracks carried with the inference motion
+math, losses on every decoder layer, AdamW + warmup/cosine, atomic checkpoints that --resume continues."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import sys
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import click
+import numpy as np
+import torch
+from torch import nn
+
+from runtime.errors import InputError
+from runtime.geometry import ego_motion, move_reference_points, object_motion, rigid_to_9d
+from runtime.model_config import ModelConfig
+from startrack_model.builder import build_model
+from startrack_model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from startrack_model.clip_dataset import ClipDataset, ClipFrame, load_training_scenes
+from startrack_model.losses import LossWeights, layer_losses
+from startrack_model.matcher import HungarianMatcher, assign_targets
+from startrack_model.model import StarTrack
+
+# --freeze groups: the paper keeps backbone + FPN fixed when adding the LMM; freezing lmm and track_embedding
+# (both start as exact identities) trains the MUTR3D baseline the LMM pretraining starts from.
+FREEZE_GROUPS = {"backbone": ("backbone", "fpn"), "lmm": ("lmm",), "track_embedding": ("track_embedding",)}
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    steps: int = 1000  # optimiser steps in total (one clip per step and process)
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 500  # DETR3D: linear warmup from lr / 3 over 500 iterations; capped at steps // 10
+    min_lr_ratio: float = 1e-3  # DETR3D's cosine floor
+    # DETR3D's max norm: its losses, like ours, are in metres with weights 2.0 / 0.25, so early gradients are
+    # large; DETR's 0.1 would clip every step of this loss scale, 35 only clips the outliers.
+    grad_clip: float = 35.0
+    clip_len: int = 3
+    seed: int = 0
+    bf16: bool = True
+    p_drop: float = 0.1  # each carried track is dropped with this probability (its object is then re-matched)
+    p_fp: float = 0.3  # each carried track adds, with this probability, a false-positive track next to it
+    save_every: int = 200
+    freeze: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["freeze"] = list(self.freeze)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainOptions":
+        return cls(**dict(d, freeze=tuple(d.get("freeze", ()))))
+
+    @property
+    def warmup(self) -> int:
+        return min(self.warmup_steps, self.steps // 10)
+
+
+def lr_factor(step: int, *, steps: int, warmup: int, min_ratio: float, warmup_ratio: float = 1.0 / 3.0) -> float:
+    """Multiplier of the base lr at `step`: linear from warmup_ratio to 1 over `warmup`, then cosine to min_ratio."""
+    if step < warmup:
+        return warmup_ratio + (1.0 - warmup_ratio) * step / warmup
+    progress = min(1.0, (step - warmup) / max(1, steps - warmup))
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+@dataclass
+class TrainTracks:
+    """Track queries carried to the next frame of a clip; instance "" marks a false-positive track."""
+
+    query: torch.Tensor  # [T, C] float32, detached
+    ref: np.ndarray  # [T, 3] float32, normalised over pc_range
+    velocity: np.ndarray  # [T, 2] float32, predicted (ego frame, m/s): drives the object motion
+    instances: list[str]  # [T]
+
+    @classmethod
+    def empty(cls, channels: int, device: torch.device) -> "TrainTracks":
+        return cls(torch.zeros(0, channels, device=device), np.zeros((0, 3), np.float32), np.zeros((0, 2), np.float32),
+                   [])
+
+
+class ClipLoss(nn.Module):
+    """forward(clip, rng) -> (loss, stats): the whole clip's loss, a module so DDP can wrap it."""
+
+    def __init__(self, model: StarTrack, *, matcher: HungarianMatcher, weights: LossWeights, p_drop: float,
+                 p_fp: float, bf16: bool):
+        super().__init__()
+        self.model = model
+        self.matcher = matcher
+        self.weights = weights
+        self.p_drop = p_drop
+        self.p_fp = p_fp
+        self.bf16 = bf16
+        self.pc_range = model.config.pc_range
+        self.num_queries = model.config.num_queries
+
+    def forward(self, clip: list[ClipFrame], rng: np.random.Generator) -> tuple[torch.Tensor, dict]:
+        """Loss = mean over frames of the sum over decoder layers of focal + L1; stats are floats."""
+        device = next(self.model.parameters()).device
+        tracks = TrainTracks.empty(self.model.config.embed_dims, device)
+        total, cls_sum, box_sum, objects = 0.0, 0.0, 0.0, 0
+        for k, frame in enumerate(clip):
+            if k:
+                tracks = self.carry(tracks, clip[k - 1], frame)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.bf16):
+                out = self.model(torch.from_numpy(frame.images).to(device),
+                                 torch.from_numpy(frame.ego_to_img).to(device),
+                                 tracks.query, torch.from_numpy(tracks.ref).to(device))
+            gt_labels = torch.from_numpy(frame.targets.labels).to(device)
+            gt_boxes = torch.from_numpy(frame.targets.boxes).to(device)
+            logits_np = out.logits.detach().float().cpu().numpy()  # [D, N, K]
+            boxes_np = out.boxes.detach().float().cpu().numpy()  # [D, N, 10]
+            for d in range(len(logits_np)):
+                # DETR: every layer is matched on its own outputs; tracks keep their instance in all of them.
+                target = assign_targets(self.matcher, logits_np[d], boxes_np[d], self.num_queries, tracks.instances,
+                                        frame.targets)
+                cls, box = layer_losses(out.logits[d], out.boxes[d], torch.from_numpy(target).to(device),
+                                        gt_labels, gt_boxes, self.weights)
+                total = total + cls + box
+                cls_sum += float(cls.detach())
+                box_sum += float(box.detach())
+            objects += len(frame.targets)
+            if k + 1 < len(clip):
+                tracks = self.select(out, target, boxes_np[-1], frame, rng)
+        n = len(clip)
+        loss = total / n
+        return loss, {"loss": float(loss.detach()), "cls": cls_sum / n, "box": box_sum / n, "objects": objects / n}
+
+    def carry(self, tracks: TrainTracks, prev: ClipFrame, frame: ClipFrame) -> TrainTracks:
+        """runtime.tracker.Tracker.predict in torch: reference points by object then ego motion (numpy, the same
+        functions), query through the one LMM twice and the track embedding. float32, as the exported graphs."""
+        if not tracks.instances:
+            return tracks
+        dt = (frame.timestamp_us - prev.timestamp_us) * 1e-6
+        object_tf = object_motion(tracks.velocity, dt)  # [T, 4, 4]
+        ego_tf = ego_motion(prev.ego_to_world, frame.ego_to_world)  # [4, 4]
+        ref = move_reference_points(tracks.ref, object_tf, ego_tf, self.pc_range).astype(np.float32)
+        t = len(tracks.instances)
+        device = tracks.query.device
+        obj9 = torch.from_numpy(rigid_to_9d(object_tf).astype(np.float32)).to(device)  # [T, 9]
+        ego9 = torch.from_numpy(np.broadcast_to(rigid_to_9d(ego_tf), (t, 9)).astype(np.float32)).to(device)  # [T, 9]
+        query = self.model.track_embedding(self.model.move_tracks(tracks.query, obj9, ego9))
+        return TrainTracks(query, ref, tracks.velocity, tracks.instances)
+
+    def select(self, out, target: np.ndarray, boxes: np.ndarray, frame: ClipFrame,
+               rng: np.random.Generator) -> TrainTracks:
+        """Last-layer rows -> next frame's tracks: rows with an object (tracks first, then fresh matches), each
+        dropped with p_drop; then per kept track, with p_fp, the unmatched detection query nearest to it (BEV
+        centres, MOTR's hard false positive) joins as a track whose target is "no object"."""
+        q = self.num_queries
+        order = np.concatenate([np.arange(q, len(target)), np.arange(q)])
+        active = order[target[order] >= 0]
+        active = active[rng.random(len(active)) >= self.p_drop]
+        free = np.flatnonzero(target[:q] < 0)
+        fp: list[int] = []
+        for row in active[rng.random(len(active)) < self.p_fp]:
+            if len(free):
+                dist = np.linalg.norm(boxes[free, :2] - boxes[row, :2], axis=1)  # [F]
+                fp.append(int(free[np.argmin(dist)]))
+                free = free[free != fp[-1]]
+        rows = np.concatenate([active, np.asarray(fp, dtype=np.int64)]).astype(np.int64)
+        rows_t = torch.from_numpy(rows).to(out.query.device)
+        instances = [frame.targets.instances[target[r]] for r in active] + [""] * len(fp)
+        # Gradients stop between frames (MUTR3D detaches the reference point but lets the query's gradient reach
+        # the previous frame): every frame's backward has the same depth whatever the clip length, the robust
+        # choice. The LMM and track embedding run after this detach, so they learn from the frame that uses them.
+        return TrainTracks(out.query[-1, rows_t].detach().float(), out.ref[-1, rows_t].detach().float().cpu().numpy(),
+                           boxes[rows, 8:10].astype(np.float32), instances)
+
+
+@lru_cache(maxsize=4)
+def _epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
+    return np.random.default_rng([seed, epoch]).permutation(n)
+
+
+def clip_index(step: int, *, rank: int, world: int, num_clips: int, seed: int) -> int:
+    """The clip a process trains on at `step`: a seeded permutation per epoch, the processes interleaved.
+    A pure function of the step, so resuming needs no sampler state."""
+    epoch, pos = divmod(step * world + rank, num_clips)
+    return int(_epoch_order(seed, epoch, num_clips)[pos])
+
+
+def set_frozen(model: StarTrack, freeze: tuple[str, ...]) -> list[nn.Parameter]:
+    """requires_grad off for the frozen groups -> the trainable parameters."""
+    for group in freeze:
+        for name in FREEZE_GROUPS[group]:
+            for p in getattr(model, name).parameters():
+                p.requires_grad_(False)
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+def set_train_mode(model: StarTrack, freeze: tuple[str, ...]) -> None:
+    """Train mode (dropout, BatchNorm batch statistics) except frozen groups, which keep their statistics."""
+    model.train()
+    for group in freeze:
+        for name in FREEZE_GROUPS[group]:
+            getattr(model, name).eval()
+
+
+@dataclass
+class Distributed:
+    rank: int
+    world: int
+    device: torch.device
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed() -> Distributed:
+    """torchrun sets WORLD_SIZE, RANK, LOCAL_RANK, MASTER_ADDR/PORT: then join the group (NCCL on GPUs, gloo on
+    CPUs) and take the GPU LOCAL_RANK. Without WORLD_SIZE: one process, the first GPU or the CPU."""
+    cuda = torch.cuda.is_available()
+    if "WORLD_SIZE" not in os.environ:
+        return Distributed(0, 1, torch.device("cuda" if cuda else "cpu"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if cuda:
+        torch.cuda.set_device(local)
+    torch.distributed.init_process_group("nccl" if cuda else "gloo")
+    return Distributed(torch.distributed.get_rank(), torch.distributed.get_world_size(),
+                       torch.device(f"cuda:{local}" if cuda else "cpu"))
+
+
+@dataclass
+class TrainResult:
+    step: int  # steps done in total, including those before a resume
+    losses: list[float]  # per step of this run, this process's clip
+
+
+def _start(out: Path, config: ModelConfig | None, init: str | None, options: TrainOptions, resume: bool):
+    """-> (model, options, train state or None). Resuming takes the saved options except steps."""
+    if resume:
+        obj = read_checkpoint(out)
+        if "train" not in obj:
+            raise InputError(out, "train", "no training state to resume (not written by startrack train)")
+        model, cfg, _ = load_checkpoint(out)
+        if config is not None and config != cfg:
+            raise InputError(out, "config", f"checkpoint holds config {cfg.name!r}, not {config.name!r}")
+        state = obj["train"]
+        saved = TrainOptions.from_dict(state["options"])
+        if options.steps < state["step"]:
+            raise InputError("<command line>", "--steps", f"{options.steps} is below the saved step {state['step']}")
+        return model, dataclasses.replace(saved, steps=options.steps), state
+    if out.exists():
+        raise InputError(out, "--out", "exists; pass --resume to continue it, or choose another path")
+    if init is not None:
+        model, cfg, _ = load_checkpoint(init)
+        if config is not None and config != cfg:
+            raise InputError(init, "config", f"checkpoint holds config {cfg.name!r}, not {config.name!r}")
+    else:
+        assert config is not None
+        torch.manual_seed(options.seed)
+        model = build_model(config)
+    return model, options, None
+
+
+def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: ModelConfig | None = None,
+          init: str | None = None, resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train `config` from scratch (or the checkpoint `init`, or continue `out` with resume) for options.steps
+    steps on the clips of every scene under `data`; writes `out` every save_every steps and at the end."""
+    out = Path(out)
+    scenes = load_training_scenes(data)  # bad --data fails before any model is built
+    unknown = sorted(set(options.freeze) - set(FREEZE_GROUPS))
+    if unknown:
+        raise InputError("<command line>", "--freeze",
+                         f"unknown group {unknown[0]!r}, expected {sorted(FREEZE_GROUPS)}")
+    model, options, state = _start(out, config, init, options, resume)
+    cfg = model.config
+    dataset = ClipDataset(scenes, cfg, options.clip_len)
+    dist = setup_distributed()
+    try:
+        model.to(dist.device)
+        params = set_frozen(model, options.freeze)
+        optimizer = torch.optim.AdamW(params, lr=options.lr, weight_decay=options.weight_decay)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda s: lr_factor(s, steps=options.steps, warmup=options.warmup,
+                                           min_ratio=options.min_lr_ratio))
+        rng = np.random.default_rng([options.seed, dist.rank])
+        start = 0
+        if state is not None:
+            if state["world_size"] != dist.world:
+                raise InputError(out, "train.world_size",
+                                 f"saved by {state['world_size']} processes, resumed by {dist.world}")
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            rng.bit_generator.state = state["numpy_rng"][dist.rank]
+            torch.set_rng_state(state["torch_rng"][dist.rank])
+            if dist.device.type == "cuda" and state["cuda_rng"][dist.rank] is not None:
+                torch.cuda.set_rng_state(state["cuda_rng"][dist.rank], dist.device)
+            start = int(state["step"])
+        else:
+            torch.manual_seed(options.seed + dist.rank)  # dropout
+        clip_loss = ClipLoss(model, matcher=HungarianMatcher(), weights=LossWeights(), p_drop=options.p_drop,
+                             p_fp=options.p_fp, bf16=options.bf16)
+        runner: nn.Module = clip_loss
+        if dist.world > 1 or "WORLD_SIZE" in os.environ:
+            # find_unused_parameters: a clip without tracks never reaches the LMM or the track embedding.
+            runner = nn.parallel.DistributedDataParallel(
+                clip_loss, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
+                find_unused_parameters=True)
+        set_train_mode(model, options.freeze)
+        losses = _loop(runner, model, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress)
+        return TrainResult(options.steps, losses)
+    finally:
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def _loop(runner, model, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress):
+    losses: list[float] = []
+    bar = (click.progressbar(length=options.steps - start, label="train", file=sys.stderr, item_show_func=lambda s: s)
+           if progress and dist.main else contextlib.nullcontext(None))
+    with bar as shown:
+        for step in range(start, options.steps):
+            clip = dataset[clip_index(step, rank=dist.rank, world=dist.world, num_clips=len(dataset),
+                                      seed=options.seed)]
+            optimizer.zero_grad(set_to_none=True)
+            loss, stats = runner(clip, rng)
+            loss.backward()
+            grad_norm = float(nn.utils.clip_grad_norm_(model.parameters(), options.grad_clip))
+            optimizer.step()
+            scheduler.step()
+            losses.append(stats["loss"])
+            if shown is not None:
+                shown.update(1, f"step {step + 1} loss {stats['loss']:.3f} (cls {stats['cls']:.3f} "
+                                f"box {stats['box']:.3f}) |g| {grad_norm:.1f}")
+            if (step + 1) % options.save_every == 0 or step + 1 == options.steps:
+                _save(out, model, optimizer, scheduler, rng, dist, options, step + 1, stats, data)
+    return losses
+
+
+def _gather(obj) -> list:
+    """Every process's obj (its RNG state), in rank order; just [obj] without a process group."""
+    if not torch.distributed.is_initialized():
+        return [obj]
+    objs = [None] * torch.distributed.get_world_size()
+    torch.distributed.all_gather_object(objs, obj)
+    return objs
+
+
+def _save(out, model, optimizer, scheduler, rng, dist, options, step, stats, data) -> None:
+    """Atomic checkpoint with everything --resume needs to continue bit for bit (on the same hardware)."""
+    numpy_rngs, torch_rngs = _gather(rng.bit_generator.state), _gather(torch.get_rng_state())
+    cuda_rngs = _gather(torch.cuda.get_rng_state(dist.device) if dist.device.type == "cuda" else None)
+    if not dist.main:
+        return
+    train_state = {"step": step, "options": options.to_dict(), "optimizer": optimizer.state_dict(),
+                   "scheduler": scheduler.state_dict(), "numpy_rng": numpy_rngs, "torch_rng": torch_rngs,
+                   "cuda_rng": cuda_rngs,
+                   "world_size": dist.world}
+    meta = {"created_by": "startrack train", "step": step, "steps": options.steps, "data": str(data),
+            "loss": stats["loss"], "torch_version": str(torch.__version__)}
+    save_checkpoint(out, model, model.config, meta=meta, train=train_state)

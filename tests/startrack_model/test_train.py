@@ -1,0 +1,236 @@
+"""Training: tracks move by the inference math, keep their instance, the loss falls on a repeated clip,
+checkpoints load and resume bit for bit after a crash, bad input is one line; LMM pretraining lowers its MSE."""
+
+import dataclasses
+import socket
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from runtime.cli import main
+from runtime.geometry import make_transform, yaw_to_matrix
+from runtime.scene import read_scene
+from runtime.synth import write_scene
+from runtime.tracker import Tracker, TrackerThresholds, TrackTable
+from small_model_setup import SMALL, randomize
+from startrack_model import train as train_module
+from startrack_model.builder import build_model
+from startrack_model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from startrack_model.clip_dataset import ClipFrame, FrameTargets
+from startrack_model.decoder import DecoderLayers
+from startrack_model.eager_graphs import EagerGraphs
+from startrack_model.lmm_pretrain import collect_pairs, fit_lmm
+from startrack_model.losses import LossWeights
+from startrack_model.matcher import HungarianMatcher
+from startrack_model.train import ClipLoss, TrainOptions, TrainTracks, clip_index, train
+
+SIX_CAMS = dataclasses.replace(SMALL, name="unit6", num_cams=6, image_width=112)  # the synth rig has six cameras
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """One synthetic scene of 3 frames at the model's input size: exactly one clip, ~20 visible objects."""
+    root = tmp_path_factory.mktemp("synth")
+    write_scene(root, 3, 0, 3, 112, 64)
+    return root
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # deterministic and polite on a shared machine
+    yield
+    torch.set_num_threads(threads)
+
+
+def clip_loss(model, p_drop=0.0, p_fp=0.0):
+    return ClipLoss(model, matcher=HungarianMatcher(), weights=LossWeights(), p_drop=p_drop, p_fp=p_fp, bf16=False)
+
+
+def bare_frame(ego_to_world, timestamp_us, instances=()):
+    targets = FrameTargets(np.zeros((len(instances), 10), np.float32), np.zeros(len(instances), np.int64),
+                           tuple(instances))
+    return ClipFrame(None, None, ego_to_world, timestamp_us, targets)
+
+
+def test_carried_tracks_move_exactly_as_the_inference_tracker_moves_them():
+    torch.manual_seed(0)
+    model = build_model(SMALL).eval()
+    randomize(model)  # a non-identity LMM and track embedding
+    rng = np.random.default_rng(0)
+    t = 4
+    query = rng.standard_normal((t, SMALL.embed_dims)).astype(np.float32)
+    ref = rng.uniform(0.2, 0.8, (t, 3)).astype(np.float32)
+    box = np.zeros((t, 10), np.float32)
+    box[:, 8:10] = rng.uniform(-10, 10, (t, 2))
+    pose0 = make_transform(yaw_to_matrix(0.3), [5.0, -2.0, 0.0])
+    pose1 = make_transform(yaw_to_matrix(0.45), [9.0, -1.0, 0.1])
+    tracker = Tracker(EagerGraphs(model))
+    tracker.tracks = TrackTable(query, ref, box, np.ones(t, np.float32), np.zeros(t, np.int64), np.arange(t),
+                                np.zeros(t, np.int64))
+    tracker.prev_ego_to_world, tracker.prev_timestamp_us = pose0, 1_000_000
+    tracker.predict(pose1, 1_500_000)
+
+    carried = clip_loss(model).carry(TrainTracks(torch.from_numpy(query), ref, box[:, 8:10], list("abcd")),
+                                     bare_frame(pose0, 1_000_000), bare_frame(pose1, 1_500_000))
+    np.testing.assert_array_equal(carried.ref, tracker.tracks.ref)
+    np.testing.assert_allclose(carried.query.detach().numpy(), tracker.tracks.query, rtol=1e-5, atol=1e-6)
+    assert carried.instances == list("abcd")
+
+
+def test_selected_tracks_keep_their_instance_then_drop_and_false_positives():
+    torch.manual_seed(0)
+    model = build_model(SMALL)
+    q, d, n, c = SMALL.num_queries, SMALL.num_layers, SMALL.num_queries + 1, SMALL.embed_dims
+    out = DecoderLayers(torch.randn(d, n, c), torch.rand(d, n, 3), torch.zeros(d, n, 7), torch.zeros(d, n, 10))
+    boxes = np.zeros((n, 10), np.float32)
+    boxes[:q, 0] = np.arange(q) * 10.0  # detection i at x = 10 i metres
+    boxes[q] = [21.0, 0, 0, 0, 0, 0, 0, 1, 3.0, -1.0]  # the track row, nearest to detection 2
+    target = np.full(n, -1)
+    target[1], target[q] = 0, 1  # detection 1 -> object "a", the track keeps object "b"
+    frame = bare_frame(np.eye(4), 0, instances=("a", "b"))
+    rng = np.random.default_rng(0)
+
+    kept = clip_loss(model).select(out, target, boxes, frame, rng)
+    assert kept.instances == ["b", "a"]  # carried tracks first, then the fresh match
+    np.testing.assert_array_equal(kept.query.numpy(), out.query[-1, [q, 1]].numpy())
+    np.testing.assert_array_equal(kept.ref, out.ref[-1, [q, 1]].numpy())
+    np.testing.assert_array_equal(kept.velocity, [[3.0, -1.0], [0.0, 0.0]])
+
+    with_fp = clip_loss(model, p_fp=1.0).select(out, target, boxes, frame, rng)
+    assert with_fp.instances == ["b", "a", "", ""]  # the free detections nearest to each track: 2 then 0
+    np.testing.assert_array_equal(with_fp.query.numpy(), out.query[-1, [q, 1, 2, 0]].numpy())
+    assert clip_loss(model, p_drop=1.0, p_fp=1.0).select(out, target, boxes, frame, rng).instances == []
+
+
+def test_clip_order_is_a_seeded_permutation_per_epoch():
+    order = [clip_index(s, rank=0, world=1, num_clips=5, seed=3) for s in range(10)]
+    assert sorted(order[:5]) == sorted(order[5:]) == list(range(5)) and order[:5] != order[5:]
+    two = [clip_index(s, rank=r, world=2, num_clips=5, seed=3) for s in range(5) for r in range(2)]
+    assert two == order
+
+
+def test_loss_falls_on_one_repeated_clip_and_the_checkpoint_loads(data, tmp_path):
+    out = tmp_path / "ckpt.pt"
+    result = train(data=data, out=out, config=SIX_CAMS, progress=False,
+                   options=TrainOptions(steps=30, lr=5e-3, seed=0, bf16=False))
+    assert result.step == 30 and len(result.losses) == 30 and all(np.isfinite(result.losses))
+    assert np.mean(result.losses[-5:]) < 0.7 * result.losses[0], result.losses
+    model, cfg, _ = load_checkpoint(out)
+    assert cfg == SIX_CAMS
+    meta = read_checkpoint(out)["meta"]
+    assert meta["step"] == 30 and meta["created_by"] == "startrack train"
+
+
+class SimulatedCrash(Exception):
+    pass
+
+
+def test_resume_after_a_crash_continues_bit_for_bit(data, tmp_path, monkeypatch):
+    options = TrainOptions(steps=4, lr=1e-3, seed=1, bf16=False, save_every=2, p_drop=0.5, p_fp=0.5)
+    straight = tmp_path / "straight.pt"
+    train(data=data, out=straight, config=SIX_CAMS, options=options, progress=False)
+
+    crashed = tmp_path / "crashed.pt"
+    real_save = train_module._save
+
+    def save_then_crash(*args):
+        real_save(*args)
+        raise SimulatedCrash("after the step-2 checkpoint")
+
+    monkeypatch.setattr(train_module, "_save", save_then_crash)
+    with pytest.raises(SimulatedCrash):
+        train(data=data, out=crashed, config=SIX_CAMS, options=options, progress=False)
+    monkeypatch.setattr(train_module, "_save", real_save)
+    assert read_checkpoint(crashed)["train"]["step"] == 2
+    resumed = train(data=data, out=crashed, options=dataclasses.replace(options, lr=1.0), resume=True, progress=False)
+    assert resumed.step == 4 and len(resumed.losses) == 2  # the saved lr wins over the new one
+    a, b = read_checkpoint(straight), read_checkpoint(crashed)
+    assert a["train"]["step"] == b["train"]["step"] == 4
+    for key, value in a["model"].items():
+        assert torch.equal(value, b["model"][key]), key
+
+
+def test_frozen_groups_keep_weights_and_batchnorm_statistics(data, tmp_path):
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "init.pt", build_model(SIX_CAMS), SIX_CAMS)
+    train(data=data, out=tmp_path / "out.pt", init=str(tmp_path / "init.pt"), progress=False,
+          options=TrainOptions(steps=2, lr=1e-3, bf16=False, freeze=("backbone", "lmm")))
+    before, after = read_checkpoint(tmp_path / "init.pt")["model"], read_checkpoint(tmp_path / "out.pt")["model"]
+    frozen = ("backbone.", "fpn.", "lmm.")  # weights and BatchNorm running statistics alike
+    changed = [key for key, value in before.items() if not torch.equal(value, after[key])]
+    assert not [key for key in changed if key.startswith(frozen)]
+    assert any(key.startswith("decoder.") for key in changed) and any(key.startswith("queries.") for key in changed)
+
+
+@pytest.mark.filterwarnings("ignore:Grad strides do not match bucket view strides")  # DDP on 1x1 conv grads
+def test_a_one_process_torchrun_group_trains_exactly_as_no_group(data, tmp_path, monkeypatch):
+    options = TrainOptions(steps=2, lr=1e-3, seed=2, bf16=False, p_drop=0.5, p_fp=0.5)
+    train(data=data, out=tmp_path / "plain.pt", config=SIX_CAMS, options=options, progress=False)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for name, value in (("WORLD_SIZE", "1"), ("RANK", "0"), ("LOCAL_RANK", "0"), ("MASTER_ADDR", "127.0.0.1"),
+                        ("MASTER_PORT", str(port))):
+        monkeypatch.setenv(name, value)  # what torchrun sets
+    train(data=data, out=tmp_path / "ddp.pt", config=SIX_CAMS, options=options, progress=False)
+    assert not torch.distributed.is_initialized()  # the group is torn down again
+    a, b = read_checkpoint(tmp_path / "plain.pt"), read_checkpoint(tmp_path / "ddp.pt")
+    assert b["train"]["world_size"] == 1
+    for key, value in a["model"].items():
+        assert torch.equal(value, b["model"][key]), key
+
+
+def test_command_trains_resumes_and_refuses_bad_input(data, tmp_path):
+    runner = CliRunner()
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "init.pt", build_model(SIX_CAMS), SIX_CAMS)
+    out = str(tmp_path / "out.pt")
+    base = ["train", "--data", str(data), "--init", str(tmp_path / "init.pt"), "--out", out, "--threads", "1"]
+    r = runner.invoke(main, base + ["--steps", "2", "--no-bf16"])
+    assert r.exit_code == 0, r.output
+    assert "step 2" in r.stdout and "train" in r.stderr  # the progress bar is on stderr
+    r = runner.invoke(main, ["train", "--data", str(data), "--out", out, "--resume", "--steps", "3"])
+    assert r.exit_code == 0, r.output
+    assert read_checkpoint(out)["train"]["step"] == 3
+
+    for args in (["train", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.pt")],
+                 ["train", "--data", str(tmp_path), "--out", str(tmp_path / "x.pt")],  # no scene.json below
+                 base + ["--steps", "1"],  # --out exists without --resume
+                 ["train", "--data", str(data), "--out", str(tmp_path / "x.pt"), "--steps", "0"],
+                 ["train", "--data", str(data), "--out", str(tmp_path / "x.pt"), "--pretrain-lmm"]):
+        r = runner.invoke(main, args)
+        assert r.exit_code == 2, (args, r.output)
+        assert r.stderr.count("\n") == 1 and "Traceback" not in r.output, r.output
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_lmm_pretraining_lowers_its_mse_and_touches_nothing_else(data):
+    torch.manual_seed(0)
+    model = build_model(SIX_CAMS).eval()
+    randomize(model, std=0.05)
+    everyone = TrackerThresholds(birth=0.0, keep=0.0)  # every query becomes a track: many pairs from 3 frames
+    pairs = collect_pairs(model, [read_scene(next(data.iterdir()))], everyone)
+    q = SIX_CAMS.num_queries
+    assert len(pairs) == q + 2 * q  # frame 1 carries the Q tracks born in frame 0, frame 2 those and Q more
+    lmm_before = {k: v.clone() for k, v in model.lmm.state_dict().items()}
+    others_before = {k: v.clone() for k, v in model.state_dict().items() if not k.startswith("lmm.")}
+    before, after = fit_lmm(model, pairs, steps=150, lr=3e-3, batch_size=32)
+    assert after < 0.2 * before, (before, after)
+    assert any(not torch.equal(v, model.lmm.state_dict()[k]) for k, v in lmm_before.items())
+    for k, v in model.state_dict().items():
+        if not k.startswith("lmm."):
+            assert torch.equal(v, others_before[k]), k
+
+
+def test_pretrain_command_refuses_a_model_that_keeps_no_tracks(data, tmp_path):
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "fresh.pt", build_model(SIX_CAMS), SIX_CAMS)  # scores ~0.01: nothing is born
+    r = CliRunner().invoke(main, ["train", "--pretrain-lmm", "--init", str(tmp_path / "fresh.pt"), "--data", str(data),
+                                  "--out", str(tmp_path / "lmm.pt"), "--threads", "1"])
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error: ")]  # after the progress bar's label
+    assert r.exit_code == 2 and len(errors) == 1 and "nothing to fit the LMM to" in errors[0], r.output
+    assert "Traceback" not in r.output
+    assert not (tmp_path / "lmm.pt").exists()
