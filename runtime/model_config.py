@@ -74,7 +74,7 @@ PRESETS = {
                          embed_dims=256, num_layers=6, num_queries=300, num_heads=8, ffn_dims=2048, lmm_heads=8,
                          image_height=900, image_width=1600),
     # Small enough to train on 2 CPU cores: ResNet-18 layout at width 32, 192x352 input, FPN 3 x 128,
-    # 4 layers, 100 queries (measured 0.19 s a training step with bf16 autocast).
+    # 4 layers, 100 queries: about 0.28 s of bf16 training per frame on one core here (0.85 s per 3-frame clip).
     "tiny": ModelConfig(name="tiny", backbone_depth=18, backbone_width=32, fpn_start_stage=2, fpn_levels=3,
                         embed_dims=128, num_layers=4, num_queries=100, num_heads=8, ffn_dims=256, lmm_heads=8,
                         image_height=192, image_width=352),
