@@ -2,12 +2,54 @@
 
 from __future__ import annotations
 
+import sys
+
 import click
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class OneLineErrors(click.Group):
+    """Click's own usage errors (a missing option, `--frames abc`) also come as one line with exit code 2."""
+
+    def main(self, *args, **kwargs):
+        kwargs["standalone_mode"] = False
+        try:
+            rv = super().main(*args, **kwargs)
+        except click.exceptions.Abort:
+            click.echo("aborted", err=True)
+            sys.exit(1)
+        except click.ClickException as e:
+            ctx = getattr(e, "ctx", None)
+            where = f"{ctx.command_path}: " if ctx is not None else ""
+            click.echo(f"error: {where}{e.format_message()}", err=True)
+            sys.exit(e.exit_code)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+@click.group(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
 def main():
     """startrack: STAR-Track multi-camera 3D multi-object tracking, from torch to ONNX to a tracker runtime."""
 
 
 # Each subcommand is registered below by its owning module section.
+from runtime.commands.track import track  # noqa: E402
+main.add_command(track)
+from runtime.commands.eval import eval_command  # noqa: E402
+main.add_command(eval_command)
+from runtime.commands.import_nuscenes import import_nuscenes  # noqa: E402
+main.add_command(import_nuscenes)
+from runtime.commands.init import init  # noqa: E402
+main.add_command(init)
+from runtime.commands.export import export  # noqa: E402
+main.add_command(export)
+from runtime.commands.infer import infer  # noqa: E402
+main.add_command(infer)
+from runtime.commands.parity import parity  # noqa: E402
+main.add_command(parity)
+from runtime.commands.synth import synth  # noqa: E402
+main.add_command(synth)
+from runtime.commands.gt_tracks import gt_tracks  # noqa: E402
+main.add_command(gt_tracks)
+from runtime.commands.render import render  # noqa: E402
+main.add_command(render)
+from runtime.commands.train import train  # noqa: E402
+main.add_command(train)

@@ -1,0 +1,52 @@
+"""The manifest (format startrack.artifacts/1) of an export, built from what the written .onnx files declare."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import onnx
+import onnxruntime as ort
+import torch
+
+from runtime.atomic_io import write_json_atomic
+from runtime.graphs import GRAPH_NAMES
+from runtime.manifest import AXES, MANIFEST_FILE, MANIFEST_FORMAT, file_sha256
+from runtime.model_config import ModelConfig
+from runtime.tracker import TrackerThresholds
+
+
+def tensor_specs(values) -> list[dict]:
+    """ONNX ValueInfos -> [{"name", "dtype" (numpy name), "shape" (ints and axis names)}]."""
+    out = []
+    for v in values:
+        t = v.type.tensor_type
+        out.append({"name": v.name, "dtype": onnx.helper.tensor_dtype_to_np_dtype(t.elem_type).name,
+                    "shape": [d.dim_param if d.dim_param else d.dim_value for d in t.shape.dim]})
+    return out
+
+
+def graph_entry(path: Path) -> dict:
+    model = onnx.load(str(path), load_external_data=False)
+    return {"file": path.name, "sha256": file_sha256(path),
+            "inputs": tensor_specs(model.graph.input), "outputs": tensor_specs(model.graph.output)}
+
+
+def build_manifest(out_dir: Path, cfg: ModelConfig, thresholds: TrackerThresholds, opset: int, ir_version: int,
+                   checkpoint_sha256: str) -> dict:
+    return {
+        "format": MANIFEST_FORMAT,
+        "graphs": {name: graph_entry(Path(out_dir) / f"{name}.onnx") for name in GRAPH_NAMES},
+        "axes": dict(AXES),
+        "config": cfg.to_dict(),
+        "thresholds": thresholds.to_dict(),
+        "opset": int(opset),
+        "ir_version": int(ir_version),
+        "versions": {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": ort.__version__},
+        "checkpoint_sha256": checkpoint_sha256,
+    }
+
+
+def write_manifest(out_dir: Path, manifest: dict) -> Path:
+    path = Path(out_dir) / MANIFEST_FILE
+    write_json_atomic(path, manifest, indent=1)
+    return path

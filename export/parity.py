@@ -1,0 +1,293 @@
+"""Eager torch vs onnxruntime over a scene, two ways:
+stepwise: the eager tracker drives, and every graph call's exact inputs also go to the ONNX graph;
+independent: both tracker loops run on their own, and the first frame where they part ways is explained.
+
+Difference measures, per output tensor: max_abs = max |onnx - eager|; max_rel = max_abs / max |eager|
+(relative to the largest eager magnitude, so elements near zero do not blow it up). An output passes when
+max_abs <= atol + rtol * max |eager|.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import expit
+
+from runtime.graphs import Graphs, feature_names
+from runtime.preprocess import preprocess_frame
+from runtime.scene import Scene
+from runtime.tracker import Tracker, TrackerThresholds
+
+PARITY_FORMAT = "startrack.parity/1"
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    atol: float
+    rtol: float
+
+    def allows(self, max_abs: float, scale: float) -> bool:
+        return max_abs <= self.atol + self.rtol * scale
+
+
+# Per output defaults, from fp32 measurements (eager fp32 itself is ~3e-4 from float64 in the decoder query).
+# The backbone is judged relative to its largest activation: its magnitudes depend on the weights.
+DEFAULT_TOLERANCES = {
+    ("backbone", "feat*"): Tolerance(atol=0.0, rtol=1e-4),
+    ("decoder", "query"): Tolerance(atol=2e-3, rtol=0.0),
+    ("decoder", "ref"): Tolerance(atol=1e-4, rtol=0.0),
+    ("decoder", "logits"): Tolerance(atol=2e-3, rtol=0.0),
+    ("decoder", "boxes"): Tolerance(atol=2e-3, rtol=1e-5),
+    ("lmm", "moved_query"): Tolerance(atol=1e-4, rtol=1e-5),
+    ("track_embedding", "embedded_query"): Tolerance(atol=1e-4, rtol=1e-5),
+}
+# Emitted tracks (world frame): metres, metres, radians, m/s, score.
+TRACK_TOLERANCES = {"translation": 1e-2, "size": 1e-2, "yaw": 1e-2, "velocity": 1e-2, "score": 1e-3}
+
+
+def tolerance_for(graph: str, output: str, atol: float | None = None, rtol: float | None = None) -> Tolerance:
+    key = (graph, "feat*") if graph == "backbone" else (graph, output)
+    tol = DEFAULT_TOLERANCES[key]
+    return Tolerance(tol.atol if atol is None else atol, tol.rtol if rtol is None else rtol)
+
+
+def diff_stats(onnx_out: np.ndarray, eager_out: np.ndarray) -> tuple[float, float, float]:
+    """-> (max_abs, max_rel, scale = max |eager|); empty tensors differ by 0."""
+    a, b = np.asarray(onnx_out, np.float64), np.asarray(eager_out, np.float64)
+    assert a.shape == b.shape, (a.shape, b.shape)
+    if a.size == 0:
+        return 0.0, 0.0, 0.0
+    max_abs = float(np.max(np.abs(a - b)))
+    scale = float(np.max(np.abs(b)))
+    return max_abs, (max_abs / scale if scale > 0 else (0.0 if max_abs == 0 else math.inf)), scale
+
+
+def call_graph(graphs: Graphs, graph: str, inputs: dict) -> dict:
+    """Call one graph of `graphs` with inputs by ONNX name -> outputs by ONNX name."""
+    if graph == "backbone":
+        feats = graphs.backbone(inputs["images"])
+        return dict(zip(feature_names(len(feats)), feats))
+    if graph == "decoder":
+        feats = [inputs[n] for n in feature_names(int(graphs.config["fpn_levels"]))]
+        out = graphs.decoder(feats, inputs["ego_to_img"], inputs["track_query"], inputs["track_ref"])
+        return {f.name: getattr(out, f.name) for f in dataclasses.fields(out)}
+    if graph == "lmm":
+        return {"moved_query": graphs.lmm(inputs["query"], inputs["transform"])}
+    assert graph == "track_embedding", graph
+    return {"embedded_query": graphs.track_embedding(inputs["query"])}
+
+
+class GraphComparer:
+    """A tracker recorder: sends every eager graph call's inputs to the ONNX graphs too and keeps, per graph
+    and output, the worst difference and per frame the rows; `last_decoder` is the ONNX decoder output."""
+
+    def __init__(self, onnx_graphs: Graphs, atol: float | None = None, rtol: float | None = None):
+        self.onnx = onnx_graphs
+        self.atol, self.rtol = atol, rtol
+        self.frame = 0
+        self.rows: list[dict] = []
+        self.last_decoder: dict | None = None
+
+    def __call__(self, graph: str, inputs: dict, outputs: dict) -> None:
+        theirs = call_graph(self.onnx, graph, inputs)
+        if graph == "decoder":
+            self.last_decoder = theirs
+        rows_in = {"backbone": None, "decoder": "track_query"}.get(graph, "query")  # the input whose axis 0 is T
+        tracks = None if rows_in is None else int(inputs[rows_in].shape[0])
+        for name, eager_out in outputs.items():
+            max_abs, max_rel, scale = diff_stats(theirs[name], eager_out)
+            tol = tolerance_for(graph, name, self.atol, self.rtol)
+            self.rows.append({"frame": self.frame, "graph": graph, "output": name, "tracks": tracks,
+                              "max_abs": max_abs, "max_rel": max_rel, "scale": scale,
+                              "ok": tol.allows(max_abs, scale)})
+
+    def summary(self) -> list[dict]:
+        """One row per (graph, output): worst max_abs and max_rel over frames, the tolerance, ok."""
+        out = {}
+        for r in self.rows:
+            key = (r["graph"], r["output"])
+            tol = tolerance_for(*key, self.atol, self.rtol)
+            s = out.setdefault(key, {"graph": key[0], "output": key[1], "calls": 0, "max_abs": 0.0, "max_rel": 0.0,
+                                     "worst_frame": r["frame"], "atol": tol.atol, "rtol": tol.rtol, "ok": True})
+            s["calls"] += 1
+            if r["max_abs"] > s["max_abs"]:
+                s["max_abs"], s["worst_frame"] = r["max_abs"], r["frame"]
+            s["max_rel"] = max(s["max_rel"], r["max_rel"])
+            s["ok"] = s["ok"] and r["ok"]
+        return list(out.values())
+
+
+def _yaw(box: dict) -> float:
+    qw, _, _, qz = box["rotation"]
+    return 2.0 * math.atan2(qz, qw)
+
+
+def _field_diffs(x: dict, y: dict) -> dict:
+    """Differences of one track's two emitted boxes, per TRACK_TOLERANCES field."""
+    out = {k: float(np.max(np.abs(np.subtract(x[k], y[k])))) for k in ("translation", "size", "velocity")}
+    out["yaw"] = abs((_yaw(x) - _yaw(y) + math.pi) % (2 * math.pi) - math.pi)
+    out["score"] = abs(x["tracking_score"] - y["tracking_score"])
+    return out
+
+
+def compare_boxes(eager: list[dict], onnx: list[dict]) -> list[str]:
+    """Problems between two frames of emitted boxes (same ids, class, and numbers within TRACK_TOLERANCES)."""
+    a, b = {x["tracking_id"]: x for x in eager}, {x["tracking_id"]: x for x in onnx}
+    problems = []
+    if set(a) != set(b):
+        only_e, only_o = sorted(set(a) - set(b), key=int), sorted(set(b) - set(a), key=int)
+        problems.append(f"emitted ids differ: eager only {only_e}, onnx only {only_o}")
+    for tid in sorted(set(a) & set(b), key=int):
+        if a[tid]["tracking_name"] != b[tid]["tracking_name"]:
+            problems.append(f"track {tid} class eager {a[tid]['tracking_name']} vs onnx {b[tid]['tracking_name']}")
+        for k, d in _field_diffs(a[tid], b[tid]).items():
+            if d > TRACK_TOLERANCES[k]:
+                problems.append(f"track {tid} {k} differs by {d:.3g} (tolerance {TRACK_TOLERANCES[k]:g})")
+    return problems
+
+
+def max_box_diffs(eager: list[dict], onnx: list[dict]) -> dict:
+    """Largest difference of each emitted field over the ids both emitted."""
+    a, b = {x["tracking_id"]: x for x in eager}, {x["tracking_id"]: x for x in onnx}
+    out = {k: 0.0 for k in TRACK_TOLERANCES}
+    for tid in set(a) & set(b):
+        for k, d in _field_diffs(a[tid], b[tid]).items():
+            out[k] = max(out[k], d)
+    return out
+
+
+def _pair(x: float, y: float) -> str:
+    digits = 4
+    while digits < 8 and f"{x:.{digits}f}" == f"{y:.{digits}f}":
+        digits += 1
+    return f"eager {x:.{digits}f} vs onnx {y:.{digits}f}"
+
+
+def threshold_flips(track_ids: np.ndarray, eager_logits: np.ndarray, onnx_logits: np.ndarray, num_queries: int,
+                    th: TrackerThresholds) -> list[str]:
+    """Decisions the two decoder outputs take differently: rows [0, Q) against birth, track rows against
+    keep (miss / emitted) and birth (misses reset)."""
+    se = expit(np.asarray(eager_logits, np.float64).max(axis=1))  # [N]
+    so = expit(np.asarray(onnx_logits, np.float64).max(axis=1))
+    out = []
+    for q in range(num_queries):
+        if (se[q] >= th.birth) != (so[q] >= th.birth):
+            born = "eager" if se[q] >= th.birth else "onnx"
+            out.append(f"query {q} score {_pair(se[q], so[q])} across birth={th.birth:g} "
+                       f"(a track is born in {born} only)")
+    for j, tid in enumerate(track_ids):
+        x, y = se[num_queries + j], so[num_queries + j]
+        for name, value in (("keep", th.keep), ("birth", th.birth)):
+            if (x >= value) != (y >= value):
+                out.append(f"track {int(tid)} score {_pair(x, y)} across {name}={value:g}")
+    return out
+
+
+def stepwise(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: TrackerThresholds, atol=None, rtol=None,
+             frames=None) -> dict:
+    """The eager tracker drives; each graph call is repeated on onnx with the same inputs, and the frame's
+    emission is also computed from the onnx decoder output on the same track state."""
+    comparer = GraphComparer(onnx, atol, rtol)
+    tracker = Tracker(eager, thresholds, recorder=comparer)
+    q = int(eager.config["num_queries"])
+    per_frame = []
+    for i, frame in enumerate(scene.frames if frames is None else frames):
+        comparer.frame = i
+        images, ego_to_img = preprocess_frame(scene, frame, eager.config)
+        tracker.predict(frame.ego_to_world, frame.timestamp_us)
+        track_ids = tracker.tracks.id.copy()
+        out = tracker.decode(images, ego_to_img)
+        shadow = copy.copy(tracker)  # same track state and id counter; update() replaces, never mutates
+        shadow.recorder = None
+        theirs = comparer.last_decoder
+        shadow.update(type(out)(**theirs))
+        onnx_boxes = shadow.emit(frame.ego_to_world, frame.token)
+        tracker.update(out)
+        eager_boxes = tracker.emit(frame.ego_to_world, frame.token)
+        problems = compare_boxes(eager_boxes, onnx_boxes)
+        if problems:
+            problems += threshold_flips(track_ids, out.logits, theirs["logits"], q, thresholds)
+        per_frame.append({"frame": i, "token": frame.token, "tracks_in": int(len(track_ids)),
+                          "emitted": len(eager_boxes), "ids": sorted((b["tracking_id"] for b in eager_boxes), key=int),
+                          "box_max_diff": max_box_diffs(eager_boxes, onnx_boxes), "problems": problems})
+    return {"graphs": comparer.summary(), "calls": comparer.rows, "frames": per_frame,
+            "ok": all(s["ok"] for s in comparer.summary()) and not any(f["problems"] for f in per_frame)}
+
+
+class _ScoreRecorder:
+    def __init__(self):
+        self.logits = None
+
+    def __call__(self, graph: str, inputs: dict, outputs: dict) -> None:
+        if graph == "decoder":
+            self.logits = outputs["logits"]
+
+
+def run_loop(graphs: Graphs, scene: Scene, thresholds: TrackerThresholds, frames=None) -> list[dict]:
+    """One tracker loop (the same steps as runtime.track_scene) keeping, per frame, what explains a decision."""
+    rec = _ScoreRecorder()
+    tracker = Tracker(graphs, thresholds, recorder=rec)
+    out = []
+    for frame in scene.frames if frames is None else frames:
+        images, ego_to_img = preprocess_frame(scene, frame, graphs.config)
+        ids_in = tracker.tracks.id.copy()
+        boxes = tracker.step(images, ego_to_img, frame.ego_to_world, frame.timestamp_us, sample_token=frame.token)
+        t = tracker.tracks
+        out.append({"token": frame.token, "ids_in": ids_in, "logits": rec.logits, "boxes": boxes,
+                    "ids": t.id.copy(), "misses": t.misses.copy()})
+    return out
+
+
+def independent(eager_run: list[dict], onnx_run: list[dict], num_queries: int, thresholds: TrackerThresholds) -> dict:
+    """Compare two complete loops frame by frame; the first frame whose track table (ids, misses) or emission
+    differs is where they part ways, explained by the threshold decisions the decoders took differently."""
+    frames, first = [], None
+    for i, (e, o) in enumerate(zip(eager_run, onnx_run)):
+        problems = compare_boxes(e["boxes"], o["boxes"])
+        same_state = np.array_equal(e["ids"], o["ids"]) and np.array_equal(e["misses"], o["misses"])
+        if not same_state and not problems:
+            problems.append(f"track tables differ: eager ids {e['ids'].tolist()} misses {e['misses'].tolist()}, "
+                            f"onnx ids {o['ids'].tolist()} misses {o['misses'].tolist()}")
+        if problems and first is None:
+            why = (threshold_flips(e["ids_in"], e["logits"], o["logits"], num_queries, thresholds)
+                   if np.array_equal(e["ids_in"], o["ids_in"]) else [])
+            first = {"frame": i, "token": e["token"], "problems": problems,
+                     "why": why or ["no threshold decision differs: the numbers drifted beyond tolerance"]}
+        frames.append({"frame": i, "token": e["token"],
+                       "eager_ids": sorted((b["tracking_id"] for b in e["boxes"]), key=int),
+                       "onnx_ids": sorted((b["tracking_id"] for b in o["boxes"]), key=int),
+                       "eager_tracks": e["ids"].tolist(), "onnx_tracks": o["ids"].tolist(),
+                       "box_max_diff": max_box_diffs(e["boxes"], o["boxes"]), "problems": problems})
+    return {"frames": frames, "first_divergence": first, "ok": first is None}
+
+
+def parity_report(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: TrackerThresholds,
+                  atol: float | None = None, rtol: float | None = None, progress=None) -> dict:
+    """Both comparisons over the whole scene -> the JSON-ready report ("ok" is the verdict)."""
+    frames = scene.frames if progress is None else progress(scene.frames, "stepwise")
+    step = stepwise(eager, onnx, scene, thresholds, atol, rtol, frames)
+    q = int(eager.config["num_queries"])
+    frames = scene.frames if progress is None else progress(scene.frames, "eager loop")
+    eager_run = run_loop(eager, scene, thresholds, frames)
+    frames = scene.frames if progress is None else progress(scene.frames, "onnx loop")
+    onnx_run = run_loop(onnx, scene, thresholds, frames)
+    ind = independent(eager_run, onnx_run, q, thresholds)
+    return {"format": PARITY_FORMAT, "scene": scene.name, "frames": len(scene.frames),
+            "thresholds": thresholds.to_dict(), "measure": "max_abs = max|onnx - eager|; max_rel = max_abs / "
+            "max|eager|; ok when max_abs <= atol + rtol * max|eager|",
+            "track_tolerances": dict(TRACK_TOLERANCES),
+            "stepwise": step, "independent": ind, "ok": bool(step["ok"] and ind["ok"])}
+
+
+def format_table(summary: list[dict]) -> str:
+    head = f"{'graph':<16} {'output':<15} {'calls':>5} {'max abs':>10} {'max rel':>10} {'frame':>5} " \
+           f"{'atol':>8} {'rtol':>8}  ok"
+    lines = [head, "-" * len(head)]
+    for s in summary:
+        lines.append(f"{s['graph']:<16} {s['output']:<15} {s['calls']:>5} {s['max_abs']:>10.3g} {s['max_rel']:>10.3g} "
+                     f"{s['worst_frame']:>5} {s['atol']:>8.2g} {s['rtol']:>8.2g}  {'yes' if s['ok'] else 'NO'}")
+    return "\n".join(lines)
