@@ -3,7 +3,6 @@ the runtime's own verifier (runtime.manifest.read_manifest) must accept it befor
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from export.manifest_writer import build_manifest, write_manifest
@@ -48,7 +47,6 @@ def export_model(model, cfg, checkpoint_sha256: str, out_dir: str | Path, opset:
         if len(set(ir_versions.values())) != 1:
             raise ExportCheckError(f"the graphs have different IR versions {ir_versions}")
         manifest = build_manifest(tmp, cfg, thresholds, opset, next(iter(ir_versions.values())), checkpoint_sha256)
-        os.chmod(write_manifest(tmp, manifest), 0o644)  # temp files are created private (0600)
-        os.chmod(tmp, 0o755)
+        write_manifest(tmp, manifest)
         read_manifest(tmp)  # the runtime must accept what we ship
     return manifest

@@ -10,7 +10,8 @@ import torch
 
 from runtime.atomic_io import write_json_atomic
 from runtime.graphs import GRAPH_NAMES
-from runtime.manifest import AXES, MANIFEST_FILE, MANIFEST_FORMAT, file_sha256
+from runtime.fields import file_sha256
+from runtime.manifest import AXES, MANIFEST_FILE, MANIFEST_FORMAT
 from runtime.model_config import ModelConfig
 from runtime.tracker import TrackerThresholds
 

@@ -6,14 +6,13 @@ Everything here is numpy + onnxruntime + json so a deployment can verify artifac
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import onnxruntime as ort
 
 from runtime.errors import InputError
+from runtime.fields import Fields, file_sha256, load_json
 from runtime.graphs import (BACKBONE_INPUTS, DECODER_EXTRA_INPUTS, DECODER_OUTPUTS, GRAPH_NAMES, LMM_INPUTS,
                             LMM_OUTPUTS, TRACK_EMBEDDING_INPUTS, TRACK_EMBEDDING_OUTPUTS, feature_names)
 from runtime.model_config import BOX_CODE_SIZE, ModelConfig
@@ -108,14 +107,6 @@ def expected_shapes(cfg: ModelConfig) -> dict:
     return out
 
 
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def provider_list(provider: str) -> list[str]:
     """'cpu' | 'cuda' -> onnxruntime providers, refusing one this onnxruntime build does not have."""
     if provider not in PROVIDERS:
@@ -139,8 +130,8 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
     if not root.is_dir():
         raise InputError(root, "directory", "not an artifacts directory")
     path = root / MANIFEST_FILE
-    data = _load_json(path)
-    m = _Fields(path)
+    data = load_json(path)
+    m = Fields(path)
     m.mapping(data, "<root>")
     fmt = m.get(data, "format")
     if fmt != MANIFEST_FORMAT:
@@ -178,58 +169,7 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
                     checkpoint_sha256, provider, sessions)
 
 
-class _Fields:
-    """Typed access to manifest.json that raises InputError naming the file and the dotted field."""
-
-    def __init__(self, file: Path):
-        self.file = file
-
-    def fail(self, field: str, problem: str):
-        raise InputError(self.file, field, problem)
-
-    def get(self, obj: dict, key: str, where: str = ""):
-        if key not in obj:
-            self.fail(f"{where}.{key}" if where else key, "missing")
-        return obj[key]
-
-    def no_extra(self, obj: dict, allowed: set, where: str):
-        extra = sorted(set(obj) - allowed)
-        if extra:
-            self.fail(f"{where}.{extra[0]}" if where else extra[0], "unknown field")
-
-    def mapping(self, v, field: str) -> dict:
-        if not isinstance(v, dict):
-            self.fail(field, f"expected an object, got {type(v).__name__}")
-        return v
-
-    def string(self, v, field: str) -> str:
-        if not isinstance(v, str) or not v:
-            self.fail(field, "expected a non-empty string")
-        return v
-
-    def integer(self, v, field: str) -> int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            self.fail(field, f"expected an integer, got {v!r:.40}")
-        return v
-
-    def sha(self, v, field: str) -> str:
-        if not (isinstance(v, str) and len(v) == 64 and all(ch in "0123456789abcdef" for ch in v)):
-            self.fail(field, "expected 64 lowercase hex digits (sha256)")
-        return v
-
-
-def _load_json(path: Path):
-    if not path.is_file():
-        raise InputError(path, "file", "not found")
-    try:
-        return json.loads(path.read_text())
-    except UnicodeDecodeError:
-        raise InputError(path, "file", "not UTF-8 text") from None
-    except json.JSONDecodeError as e:
-        raise InputError(path, "json", f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
-
-
-def _read_tensors(m: _Fields, raw, where: str, names: tuple) -> tuple:
+def _read_tensors(m: Fields, raw, where: str, names: tuple) -> tuple:
     if not isinstance(raw, list):
         m.fail(where, "expected a list of tensors")
     got = [t.get("name") if isinstance(t, dict) else None for t in raw]
@@ -249,7 +189,7 @@ def _read_tensors(m: _Fields, raw, where: str, names: tuple) -> tuple:
     return tuple(out)
 
 
-def _read_graph(m: _Fields, root: Path, g: str, raw, cfg: ModelConfig) -> GraphSpec:
+def _read_graph(m: Fields, root: Path, g: str, raw, cfg: ModelConfig) -> GraphSpec:
     where = f"graphs.{g}"
     m.mapping(raw, where)
     m.no_extra(raw, {"file", "sha256", "inputs", "outputs"}, where)
@@ -281,7 +221,7 @@ def _read_graph(m: _Fields, root: Path, g: str, raw, cfg: ModelConfig) -> GraphS
     return spec
 
 
-def _check_feature_shapes(m: _Fields, graphs: dict, levels: int) -> None:
+def _check_feature_shapes(m: Fields, graphs: dict, levels: int) -> None:
     produced = {t.name: t.shape for t in graphs["backbone"].outputs}
     for i, t in enumerate(graphs["decoder"].inputs[:levels]):
         if t.shape != produced[t.name]:

@@ -12,6 +12,7 @@ import numpy as np
 
 from runtime.atomic_io import atomic_dir
 from runtime.errors import InputError
+from runtime.fields import Fields, load_json
 from runtime.model_config import TRACKING_CLASSES
 
 SCENE_FORMAT = "startrack.scene/1"
@@ -59,75 +60,7 @@ class Scene:
         return self.root / frame.images[cam]
 
 
-class _Fields:
-    """Typed field access that raises InputError naming the file and the dotted field path."""
-
-    def __init__(self, file: Path):
-        self.file = file
-
-    def fail(self, field: str, problem: str):
-        raise InputError(self.file, field, problem)
-
-    def get(self, obj: dict, key: str, where: str):
-        if key not in obj:
-            self.fail(f"{where}.{key}" if where else key, "missing")
-        return obj[key]
-
-    def no_extra(self, obj: dict, allowed: set, where: str):
-        extra = sorted(set(obj) - allowed)
-        if extra:
-            self.fail(f"{where}.{extra[0]}" if where else extra[0], "unknown field")
-
-    def mapping(self, v, field: str) -> dict:
-        if not isinstance(v, dict):
-            self.fail(field, f"expected an object, got {type(v).__name__}")
-        return v
-
-    def string(self, v, field: str) -> str:
-        if not isinstance(v, str) or not v:
-            self.fail(field, "expected a non-empty string")
-        return v
-
-    def integer(self, v, field: str, minimum: int | None = None) -> int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            self.fail(field, f"expected an integer, got {v!r:.40}")
-        if minimum is not None and v < minimum:
-            self.fail(field, f"expected an integer >= {minimum}, got {v}")
-        return v
-
-    def array(self, v, field: str, shape: tuple) -> np.ndarray:
-        try:
-            a = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError):
-            self.fail(field, f"expected numbers of shape {list(shape)}")
-        if a.shape != shape or any(isinstance(x, bool) for x in np.asarray(v, dtype=object).ravel()):
-            self.fail(field, f"expected numbers of shape {list(shape)}, got shape {list(a.shape)}")
-        if not np.all(np.isfinite(a)):
-            self.fail(field, "contains NaN or infinity")
-        return a
-
-    def rigid(self, v, field: str) -> np.ndarray:
-        m = self.array(v, field, (4, 4))
-        if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-9):
-            self.fail(field, "last row must be [0, 0, 0, 1]")
-        r = m[:3, :3]
-        if not np.allclose(r @ r.T, np.eye(3), atol=1e-5) or abs(np.linalg.det(r) - 1.0) > 1e-5:
-            self.fail(field, "rotation part is not orthonormal with determinant +1")
-        return m
-
-
-def _load_json(path: Path):
-    if not path.is_file():
-        raise InputError(path, "file", "not found")
-    try:
-        return json.loads(path.read_text())
-    except UnicodeDecodeError:
-        raise InputError(path, "file", "not UTF-8 text") from None
-    except json.JSONDecodeError as e:
-        raise InputError(path, "json", f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
-
-
-def _read_camera(f: _Fields, name: str, c) -> Camera:
+def _read_camera(f: Fields, name: str, c) -> Camera:
     where = f"cameras.{name}"
     c = f.mapping(c, where)
     f.no_extra(c, {"width", "height", "intrinsic", "cam_to_ego"}, where)
@@ -143,7 +76,7 @@ def _read_camera(f: _Fields, name: str, c) -> Camera:
     return Camera(name, width, height, k, f.rigid(f.get(c, "cam_to_ego", where), f"{where}.cam_to_ego"))
 
 
-def _read_frame(f: _Fields, i: int, fr, root: Path, cameras: dict) -> Frame:
+def _read_frame(f: Fields, i: int, fr, root: Path, cameras: dict) -> Frame:
     where = f"frames[{i}]"
     fr = f.mapping(fr, where)
     f.no_extra(fr, {"token", "timestamp_us", "ego_to_world", "images"}, where)
@@ -170,7 +103,7 @@ def _read_frame(f: _Fields, i: int, fr, root: Path, cameras: dict) -> Frame:
     return Frame(token, ts, pose, dict(images))
 
 
-def _read_box(f: _Fields, where: str, b) -> Box:
+def _read_box(f: Fields, where: str, b) -> Box:
     b = f.mapping(b, where)
     keys = ("instance", "category", "translation", "size", "rotation", "velocity", "num_pts")
     f.no_extra(b, set(keys), where)
@@ -191,8 +124,8 @@ def _read_box(f: _Fields, where: str, b) -> Box:
 
 
 def _read_annotations(path: Path, tokens: list) -> dict:
-    f = _Fields(path)
-    data = f.mapping(_load_json(path), "")
+    f = Fields(path)
+    data = f.mapping(load_json(path), "")
     f.no_extra(data, {"format", "frames"}, "")
     fmt = f.get(data, "format", "")
     if fmt != ANNOTATIONS_FORMAT:
@@ -217,8 +150,8 @@ def read_scene(path: str | Path, check_images: bool = True) -> Scene:
     if not root.is_dir():
         raise InputError(root, "directory", "not a scene directory")
     file = root / "scene.json"
-    f = _Fields(file)
-    data = f.mapping(_load_json(file), "")
+    f = Fields(file)
+    data = f.mapping(load_json(file), "")
     f.no_extra(data, {"format", "name", "cameras", "frames"}, "")
     fmt = f.get(data, "format", "")
     if fmt != SCENE_FORMAT:

@@ -3,7 +3,6 @@ and validated field by field, so a crafted file is refused before any of it is t
 
 from __future__ import annotations
 
-import hashlib
 import io
 from pathlib import Path
 
@@ -11,6 +10,7 @@ import torch
 
 from runtime.atomic_io import write_bytes_atomic
 from runtime.errors import InputError
+from runtime.fields import file_sha256
 from runtime.model_config import ModelConfig
 from startrack_model.builder import build_model
 from startrack_model.model import StarTrack
@@ -18,14 +18,6 @@ from startrack_model.model import StarTrack
 CHECKPOINT_FORMAT = "startrack.checkpoint/1"
 _KEYS = {"format", "config", "model", "meta"}
 _OPTIONAL_KEYS = {"train"}  # optimiser/scheduler state for --resume, left to the trainer
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def save_checkpoint(path: str | Path, model: StarTrack, cfg: ModelConfig, meta: dict | None = None,
@@ -99,7 +91,7 @@ def _check_state(path: Path, cfg: ModelConfig, state: dict) -> None:
 def load_checkpoint(path: str | Path) -> tuple[StarTrack, ModelConfig, str]:
     """-> (model in eval mode on CPU, its config, sha256 of the file)."""
     path = Path(path)
-    digest = sha256_file(path) if path.is_file() else ""
+    digest = file_sha256(path) if path.is_file() else ""
     obj = read_checkpoint(path)
     cfg = obj["config"]
     _check_state(path, cfg, obj["model"])

@@ -19,11 +19,12 @@ def init(config_name: str, out_path: str, seed: int):
     import torch
 
     from startrack_model.builder import build_model, count_parameters
-    from startrack_model.checkpoint import save_checkpoint, sha256_file
+    from runtime.fields import file_sha256
+    from startrack_model.checkpoint import save_checkpoint
 
     torch.manual_seed(seed)
     model = build_model(cfg)
     save_checkpoint(out_path, model, cfg, meta={"created_by": "startrack init", "seed": seed,
                                                 "torch_version": str(torch.__version__)})
     click.echo(f"wrote {out_path}: config {cfg.name}, {count_parameters(model)} parameters, "
-               f"sha256 {sha256_file(out_path)}")
+               f"sha256 {file_sha256(out_path)}")

@@ -19,7 +19,7 @@ from artifact_builders import TINY, cli, shared_tiny  # noqa: E402
 import export.onnx_export as onnx_export  # noqa: E402
 from export.artifacts import export_artifacts  # noqa: E402
 from export.onnx_export import ExportCheckError  # noqa: E402
-from runtime.manifest import file_sha256  # noqa: E402
+from runtime.fields import file_sha256  # noqa: E402
 from runtime.tracker import TrackerThresholds  # noqa: E402
 
 GRAPH_FILES = ["backbone.onnx", "decoder.onnx", "lmm.onnx", "track_embedding.onnx"]

@@ -12,7 +12,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "export"))  # the s
 from artifact_builders import OTHER, TINY, shared_tiny  # noqa: E402
 
 from runtime.errors import InputError  # noqa: E402
-from runtime.manifest import file_sha256, read_manifest  # noqa: E402
+from runtime.fields import file_sha256  # noqa: E402
+from runtime.manifest import read_manifest  # noqa: E402
 from runtime.ort_graphs import OrtGraphs  # noqa: E402
 from runtime.tracker import TrackerThresholds  # noqa: E402
 

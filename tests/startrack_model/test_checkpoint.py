@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from runtime.errors import InputError
-from startrack_model.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint, sha256_file
+from runtime.fields import file_sha256
+from startrack_model.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
 
 from small_model_setup import SMALL, frame_inputs, randomize, small_model
 
@@ -41,7 +42,7 @@ def test_round_trip_gives_identical_outputs(tmp_path):
     path = tmp_path / "x.pt"
     save_checkpoint(path, model, SMALL, meta={"seed": 0})
     loaded, cfg, digest = load_checkpoint(path)
-    assert cfg == SMALL and digest == sha256_file(path) and len(digest) == 64
+    assert cfg == SMALL and digest == file_sha256(path) and len(digest) == 64
     assert not loaded.training
     images, e2i, tq, tr = (torch.from_numpy(x) for x in frame_inputs())
     with torch.no_grad():
@@ -53,7 +54,7 @@ def test_round_trip_gives_identical_outputs(tmp_path):
 def test_same_weights_give_the_same_bytes(tmp_path):
     save_checkpoint(tmp_path / "a.pt", small_model(seed=3), SMALL)
     save_checkpoint(tmp_path / "b.pt", small_model(seed=3), SMALL)
-    assert sha256_file(tmp_path / "a.pt") == sha256_file(tmp_path / "b.pt")
+    assert file_sha256(tmp_path / "a.pt") == file_sha256(tmp_path / "b.pt")
 
 
 @pytest.mark.parametrize("container", ["torch.save", "pickle"])

@@ -4,7 +4,8 @@ from click.testing import CliRunner
 
 from runtime.cli import main
 from runtime.model_config import PRESETS
-from startrack_model.checkpoint import load_checkpoint, sha256_file
+from runtime.fields import file_sha256
+from startrack_model.checkpoint import load_checkpoint
 
 
 def test_writes_a_loadable_deterministic_checkpoint(tmp_path):
@@ -13,7 +14,7 @@ def test_writes_a_loadable_deterministic_checkpoint(tmp_path):
     for name, seed in (("a.pt", 7), ("b.pt", 7), ("c.pt", 8)):
         r = runner.invoke(main, ["init", "--config", "tiny", "--out", str(tmp_path / name), "--seed", str(seed)])
         assert r.exit_code == 0, r.output
-        outs.append(sha256_file(tmp_path / name))
+        outs.append(file_sha256(tmp_path / name))
     assert outs[0] == outs[1] != outs[2]
     model, cfg, digest = load_checkpoint(tmp_path / "a.pt")
     assert cfg == PRESETS["tiny"] and digest == outs[0] and model.config == cfg
