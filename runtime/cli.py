@@ -53,3 +53,5 @@ from runtime.commands.render import render  # noqa: E402
 main.add_command(render)
 from runtime.commands.train import train  # noqa: E402
 main.add_command(train)
+from runtime.commands.demo import demo  # noqa: E402
+main.add_command(demo)

@@ -1,0 +1,56 @@
+"""`startrack demo`: the shipped default end to end on a held-out synthetic scene, with onnxruntime only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from runtime.commands import user_errors
+from runtime.errors import InputError
+from runtime.evaluate import evaluate, format_metrics_table
+from runtime.ort_graphs import OrtGraphs
+from runtime.render import render_video
+from runtime.scene import read_scene
+from runtime.submission import write_submission
+from runtime.synth.generate import write_scene
+from runtime.track_scene import track_scene
+
+SHIPPED = Path(__file__).resolve().parents[2] / "artifacts" / "tiny"
+HELD_OUT_SEED = 1000  # training scenes use small seeds (scripts/train_tiny.sh: 1 and 2)
+
+
+@click.command("demo")
+@click.option("--out", default="demo", show_default=True, type=click.Path(file_okay=False),
+              help="Folder for the scene, tracks.json, metrics.json and demo.mp4.")
+@click.option("--onnx", "onnx_dir", default=str(SHIPPED), show_default=True,
+              help="Artifacts directory to run (the shipped tiny model by default).")
+@click.option("--frames", type=click.IntRange(min=2), default=20, show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=HELD_OUT_SEED, show_default=True,
+              help="Synthetic world seed; the default is held out from training.")
+@click.option("--video/--no-video", default=True, show_default=True, help="Also render demo.mp4.")
+@user_errors
+def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool):
+    """Synthesize a held-out scene, track it with the ONNX graphs, score it with the official nuScenes metrics,
+    and render the result."""
+    if not (Path(onnx_dir) / "manifest.json").is_file():
+        raise InputError(onnx_dir, "--onnx", "no manifest.json: export a checkpoint with `startrack export` first")
+    graphs = OrtGraphs(onnx_dir)
+    out_dir = Path(out)
+    with click.progressbar(length=frames, label="synthesizing a held-out scene", file=click.get_text_stream("stderr")) as bar:
+        scene_dir = write_scene(out_dir / "scenes", seed, 0, frames, 800, 450, on_frame=lambda: bar.update(1))
+    scene = read_scene(scene_dir)
+    results = track_scene(graphs, scene, graphs.thresholds)
+    write_submission(out_dir / "tracks.json", results)
+    boxes = sum(map(len, results.values()))
+    click.echo(f"tracked {scene.name}: {boxes} boxes over {len(results)} frames -> {out_dir / 'tracks.json'}",
+               err=True)
+    if boxes:
+        click.echo(format_metrics_table(evaluate(out_dir / "tracks.json", [scene_dir], out_dir / "metrics.json")))
+    else:
+        click.echo("nothing tracked: the devkit cannot score an empty submission", err=True)
+    if video:
+        with click.progressbar(length=len(scene.frames), label="rendering",
+                               file=click.get_text_stream("stderr")) as bar:
+            render_video(scene, results, out_dir / "demo.mp4", on_frame=lambda: bar.update(1))
+        click.echo(f"video: {out_dir / 'demo.mp4'}", err=True)

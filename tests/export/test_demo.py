@@ -1,0 +1,30 @@
+"""`startrack demo` end to end on an exported model: held-out scene, ONNX tracking, official metrics, video."""
+
+import json
+
+import cv2
+
+from artifact_builders import STRADDLE_BIAS, TINY, cli, export, make_checkpoint
+from runtime.submission import read_submission
+
+
+def test_demo_tracks_scores_and_renders_a_held_out_scene(tmp_path):
+    artifacts = export(make_checkpoint(tmp_path / "x.pt", TINY, class_bias=STRADDLE_BIAS + 1.0), tmp_path / "art")
+    r = cli("demo", "--onnx", artifacts, "--out", tmp_path / "demo", "--frames", "3", "--seed", "1000")
+    assert r.returncode == 0, r.stderr
+    scene = tmp_path / "demo" / "scenes" / "synth-s1000-000"
+    tokens = [f["token"] for f in json.loads((scene / "scene.json").read_text())["frames"]]
+    results = read_submission(tmp_path / "demo" / "tracks.json", expected_tokens=tokens)["results"]
+    assert sum(map(len, results.values())) > 0  # the raised class bias makes the untrained model track
+    metrics = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert {"amota", "recall", "ids"} <= set(metrics)
+    assert "overall" in r.stdout
+    video = cv2.VideoCapture(str(tmp_path / "demo" / "demo.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+
+
+def test_demo_without_artifacts_says_so_in_one_line(tmp_path):
+    r = cli("demo", "--onnx", tmp_path / "nothing", "--out", tmp_path / "demo")
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and "--onnx" in r.stderr and "startrack export" in r.stderr
+    assert not (tmp_path / "demo").exists()
