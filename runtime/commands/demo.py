@@ -34,7 +34,8 @@ def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool):
     """Synthesize a held-out scene, track it with the ONNX graphs, score it with the official nuScenes metrics,
     and render the result."""
     if not (Path(onnx_dir) / "manifest.json").is_file():
-        raise InputError(onnx_dir, "--onnx", "no manifest.json: export a checkpoint with `startrack export` first")
+        raise InputError(onnx_dir, "--onnx", "no manifest.json: no model is shipped there yet; train one "
+                                             "(scripts/train_tiny.sh) and `startrack export` it, then pass --onnx")
     graphs = OrtGraphs(onnx_dir)
     out_dir = Path(out)
     with click.progressbar(length=frames, label="synthesizing a held-out scene", file=click.get_text_stream("stderr")) as bar:
