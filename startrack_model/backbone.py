@@ -36,6 +36,13 @@ def _conv_bn(in_ch: int, out_ch: int, kernel: int, stride: int) -> tuple[nn.Conv
     return nn.Conv2d(in_ch, out_ch, kernel, stride=stride, padding=kernel // 2, bias=False), nn.BatchNorm2d(out_ch)
 
 
+def _shortcut(in_channels: int, out: int, stride: int) -> nn.Sequential | None:
+    """1x1 conv + BN projection where the residual changes shape, else None (identity)."""
+    if stride != 1 or in_channels != out:
+        return nn.Sequential(*_conv_bn(in_channels, out, 1, stride))
+    return None
+
+
 class BasicBlock(nn.Module):
     expansion = 1
 
@@ -45,9 +52,7 @@ class BasicBlock(nn.Module):
         self.conv1, self.bn1 = _conv_bn(in_channels, width, 3, stride)
         self.conv2, self.bn2 = _conv_bn(width, out, 3, 1)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample = None
-        if stride != 1 or in_channels != out:
-            self.downsample = nn.Sequential(*_conv_bn(in_channels, out, 1, stride))
+        self.downsample = _shortcut(in_channels, out, stride)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -68,9 +73,7 @@ class Bottleneck(nn.Module):
         self.conv2, self.bn2 = _conv_bn(width, width, 3, stride)
         self.conv3, self.bn3 = _conv_bn(width, out, 1, 1)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample = None
-        if stride != 1 or in_channels != out:
-            self.downsample = nn.Sequential(*_conv_bn(in_channels, out, 1, stride))
+        self.downsample = _shortcut(in_channels, out, stride)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)
