@@ -1,6 +1,6 @@
 """The tracker loop over the four graphs (runtime.graphs): predict -> decode -> update -> emit.
 
-The track table is numpy state owned by one Tracker; the lifecycle is MUTR3D's (DESIGN.md "Inference lifecycle").
+The track table is numpy state owned by one Tracker; the lifecycle is MUTR3D's (docs/formats.md, "The tracker lifecycle").
 """
 
 from __future__ import annotations

@@ -46,7 +46,8 @@ def collect_pairs(model: StarTrack, scenes: list[Scene], thresholds: TrackerThre
                   progress: bool = False) -> LmmPairs:
     """Track every scene with the inference loop (LMM bypassed). A pair is stored for each track shown at t
     (score >= keep) that is still in the table after frame t+1; the transforms are the ones Tracker.predict
-    computes for it."""
+    computes for it. Only tracks still shown at t+1 (score >= keep there too) count: a missed track's query
+    at t+1 is not what the LMM should predict."""
     graphs = GraphsWithoutLmm(model)
     c = model.config.embed_dims
     parts: dict[str, list[np.ndarray]] = {"query": [], "object_transform": [], "ego_transform": [], "target": []}
@@ -64,7 +65,9 @@ def collect_pairs(model: StarTrack, scenes: list[Scene], thresholds: TrackerThre
                 if prev_pose is None or len(before) == 0:
                     continue
                 row_of = {int(i): r for r, i in enumerate(tracker.tracks.id)}
-                keep = [r for r, i in enumerate(before.id) if int(i) in row_of and before.score[r] >= thresholds.keep]
+                after = tracker.tracks.score
+                keep = [r for r, i in enumerate(before.id) if int(i) in row_of and before.score[r] >= thresholds.keep
+                        and after[row_of[int(i)]] >= thresholds.keep]  # a track missed at t+1 is no target
                 if not keep:
                     continue
                 dt = (frame.timestamp_us - prev_time) * 1e-6

@@ -57,16 +57,20 @@ class HungarianMatcher:
 def assign_targets(matcher: HungarianMatcher, logits: np.ndarray, boxes: np.ndarray, num_queries: int,
                    track_instances: list[str], targets: FrameTargets) -> np.ndarray:
     """One decoder layer's outputs over N = Q + T rows (detections first) -> target object index per row [N]
-    (NO_OBJECT for background). Track row Q + i keeps track_instances[i]: its target is that instance in this
-    frame, or NO_OBJECT when it is gone (or when the track is a false positive, instance ""). The detection
-    rows are matched to the objects that no track claims."""
+    (NO_OBJECT for background). Track row Q + i of a real instance keeps track_instances[i]: its target is that
+    instance in this frame, or NO_OBJECT while it is gone. The objects that no track claims are matched to the
+    detection rows and, as in MUTR3D, to the false-positive tracks (instance ""): such a slot may pick up an
+    object that appears."""
     n = len(logits)
     assert n == num_queries + len(track_instances), (n, num_queries, len(track_instances))
     target = np.full(n, NO_OBJECT, dtype=np.int64)
     index = {inst: m for m, inst in enumerate(targets.instances)}
     for i, inst in enumerate(track_instances):
-        target[num_queries + i] = index.get(inst, NO_OBJECT)
+        if inst:
+            target[num_queries + i] = index.get(inst, NO_OBJECT)
     free = np.setdiff1d(np.arange(len(targets)), target[num_queries:])  # objects no track claims
-    rows, cols = matcher(logits[:num_queries], boxes[:num_queries], targets.labels[free], targets.boxes[free])
-    target[rows] = free[cols]
+    open_rows = np.concatenate([np.arange(num_queries),
+                                num_queries + np.flatnonzero([not inst for inst in track_instances])]).astype(np.int64)
+    rows, cols = matcher(logits[open_rows], boxes[open_rows], targets.labels[free], targets.boxes[free])
+    target[open_rows[rows]] = free[cols]
     return target

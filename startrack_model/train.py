@@ -20,6 +20,7 @@ from torch import nn
 from runtime.errors import InputError
 from runtime.geometry import ego_motion, move_reference_points, object_motion, rigid_to_9d
 from runtime.model_config import ModelConfig
+from startrack_model.aux_head import DenseAuxHead, dense_aux_loss, dense_targets
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from startrack_model.clip_dataset import ClipDataset, ClipFrame, load_training_scenes
@@ -49,6 +50,10 @@ class TrainOptions:
     p_fp: float = 0.3  # each carried track adds, with this probability, a false-positive track next to it
     save_every: int = 200
     freeze: tuple[str, ...] = ()
+    # Weight of the training-only dense auxiliary loss on the first FPN level (startrack_model.aux_head); 0 = off.
+    aux_weight: float = 0.0
+    # Also write a model-only copy <out stem>.step<N>.pt every this many steps (learning curves); 0 = never.
+    snapshot_every: int = 0
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -76,7 +81,7 @@ def lr_factor(step: int, *, steps: int, warmup: int, min_ratio: float, warmup_ra
 class TrainTracks:
     """Track queries carried to the next frame of a clip; instance "" marks a false-positive track."""
 
-    query: torch.Tensor  # [T, C] float32, detached
+    query: torch.Tensor  # [T, C] float32; its gradient reaches the frame it came from
     ref: np.ndarray  # [T, 3] float32, normalised over pc_range
     velocity: np.ndarray  # [T, 2] float32, predicted (ego frame, m/s): drives the object motion
     instances: list[str]  # [T]
@@ -91,9 +96,11 @@ class ClipLoss(nn.Module):
     """forward(clip, rng) -> (loss, stats): the whole clip's loss, a module so DDP can wrap it."""
 
     def __init__(self, model: StarTrack, *, matcher: HungarianMatcher, weights: LossWeights, p_drop: float,
-                 p_fp: float, bf16: bool):
+                 p_fp: float, bf16: bool, aux_head: DenseAuxHead | None = None, aux_weight: float = 0.0):
         super().__init__()
         self.model = model
+        self.aux_head = aux_head
+        self.aux_weight = aux_weight
         self.matcher = matcher
         self.weights = weights
         self.p_drop = p_drop
@@ -106,14 +113,18 @@ class ClipLoss(nn.Module):
         """Loss = mean over frames of the sum over decoder layers of focal + L1; stats are floats."""
         device = next(self.model.parameters()).device
         tracks = TrainTracks.empty(self.model.config.embed_dims, device)
-        total, cls_sum, box_sum, objects = 0.0, 0.0, 0.0, 0
+        total, cls_sum, box_sum, aux_sum, objects = 0.0, 0.0, 0.0, 0.0, 0
         for k, frame in enumerate(clip):
             if k:
                 tracks = self.carry(tracks, clip[k - 1], frame)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.bf16):
-                out = self.model(torch.from_numpy(frame.images).to(device),
-                                 torch.from_numpy(frame.ego_to_img).to(device),
-                                 tracks.query, torch.from_numpy(tracks.ref).to(device))
+                feats = self.model.extract_features(torch.from_numpy(frame.images).to(device))
+                out = self.model.decode(feats, torch.from_numpy(frame.ego_to_img).to(device),
+                                        tracks.query, torch.from_numpy(tracks.ref).to(device))
+                if self.aux_head is not None:
+                    aux = self.aux_weight * self.dense_loss(feats[0], frame)
+                    total = total + aux
+                    aux_sum += float(aux.detach())
             gt_labels = torch.from_numpy(frame.targets.labels).to(device)
             gt_boxes = torch.from_numpy(frame.targets.boxes).to(device)
             logits_np = out.logits.detach().float().cpu().numpy()  # [D, N, K]
@@ -129,10 +140,18 @@ class ClipLoss(nn.Module):
                 box_sum += float(box.detach())
             objects += len(frame.targets)
             if k + 1 < len(clip):
-                tracks = self.select(out, target, boxes_np[-1], frame, rng)
+                tracks = self.select(out, target, boxes_np[-1], frame, rng, tracks.instances)
         n = len(clip)
         loss = total / n
-        return loss, {"loss": float(loss.detach()), "cls": cls_sum / n, "box": box_sum / n, "objects": objects / n}
+        return loss, {"loss": float(loss.detach()), "cls": cls_sum / n, "box": box_sum / n, "aux": aux_sum / n,
+                      "objects": objects / n}
+
+    def dense_loss(self, feat: torch.Tensor, frame: ClipFrame) -> torch.Tensor:
+        """The auxiliary head's loss on feat [V, C, h, w] against this frame's projected box centres."""
+        targets = dense_targets(frame.targets.boxes, frame.targets.labels, frame.ego_to_img,
+                                image_hw=frame.images.shape[1:3], feat_hw=tuple(feat.shape[-2:]),
+                                num_classes=self.model.config.num_classes)
+        return dense_aux_loss(self.aux_head, feat, targets)
 
     def carry(self, tracks: TrainTracks, prev: ClipFrame, frame: ClipFrame) -> TrainTracks:
         """runtime.tracker.Tracker.predict in torch: reference points by object then ego motion (numpy, the same
@@ -150,14 +169,19 @@ class ClipLoss(nn.Module):
         query = self.model.track_embedding(self.model.move_tracks(tracks.query, obj9, ego9))
         return TrainTracks(query, ref, tracks.velocity, tracks.instances)
 
-    def select(self, out, target: np.ndarray, boxes: np.ndarray, frame: ClipFrame,
-               rng: np.random.Generator) -> TrainTracks:
-        """Last-layer rows -> next frame's tracks: rows with an object (tracks first, then fresh matches), each
-        dropped with p_drop; then per kept track, with p_fp, the unmatched detection query nearest to it (BEV
-        centres, MOTR's hard false positive) joins as a track whose target is "no object"."""
+    def select(self, out, target: np.ndarray, boxes: np.ndarray, frame: ClipFrame, rng: np.random.Generator,
+               carried: list[str]) -> TrainTracks:
+        """Last-layer rows -> next frame's tracks (MUTR3D's ClipMatcher). Kept: every carried track of a real
+        instance, whether or not its object is in this frame (it stays with its instance, so the inactive path
+        and re-identification after an occlusion are trained); false-positive tracks that matched an object that
+        appeared (they then take its instance); fresh detections matched to an object. Each is dropped with
+        p_drop. Then per kept track, with p_fp, the unmatched detection query nearest to it (BEV centres, MOTR's
+        hard false positive) joins as a track of instance "" for one frame: unmatched there, it is let go."""
         q = self.num_queries
-        order = np.concatenate([np.arange(q, len(target)), np.arange(q)])
-        active = order[target[order] >= 0]
+        real = [q + i for i, inst in enumerate(carried) if inst]
+        fp_matched = [q + i for i, inst in enumerate(carried) if not inst and target[q + i] >= 0]
+        fresh = np.flatnonzero(target[:q] >= 0).tolist()
+        active = np.asarray(real + fp_matched + fresh, dtype=np.int64)
         active = active[rng.random(len(active)) >= self.p_drop]
         free = np.flatnonzero(target[:q] < 0)
         fp: list[int] = []
@@ -168,11 +192,11 @@ class ClipLoss(nn.Module):
                 free = free[free != fp[-1]]
         rows = np.concatenate([active, np.asarray(fp, dtype=np.int64)]).astype(np.int64)
         rows_t = torch.from_numpy(rows).to(out.query.device)
-        instances = [frame.targets.instances[target[r]] for r in active] + [""] * len(fp)
-        # Gradients stop between frames (MUTR3D detaches the reference point but lets the query's gradient reach
-        # the previous frame): every frame's backward has the same depth whatever the clip length, the robust
-        # choice. The LMM and track embedding run after this detach, so they learn from the frame that uses them.
-        return TrainTracks(out.query[-1, rows_t].detach().float(), out.ref[-1, rows_t].detach().float().cpu().numpy(),
+        instances = [carried[r - q] if r >= q and carried[r - q] else frame.targets.instances[target[r]]
+                     for r in active] + [""] * len(fp)
+        # MUTR3D: the reference point (and the velocity that drives the object motion) is detached, the query is
+        # not, so the next frame's loss trains this frame's decoder, the LMM and the track embedding jointly.
+        return TrainTracks(out.query[-1, rows_t].float(), out.ref[-1, rows_t].detach().float().cpu().numpy(),
                            boxes[rows, 8:10].astype(np.float32), instances)
 
 
@@ -278,8 +302,15 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
     dataset = ClipDataset(scenes, cfg, options.clip_len)
     dist = setup_distributed()
     try:
+        aux_head = None
+        if options.aux_weight > 0:
+            torch.manual_seed(options.seed + 1)
+            aux_head = DenseAuxHead(in_channels=cfg.embed_dims, num_classes=cfg.num_classes)
+            if state is not None:
+                aux_head.load_state_dict(state["aux_head"])
+            aux_head.to(dist.device)
         model.to(dist.device)
-        params = set_frozen(model, options.freeze)
+        params = set_frozen(model, options.freeze) + (list(aux_head.parameters()) if aux_head is not None else [])
         optimizer = torch.optim.AdamW(params, lr=options.lr, weight_decay=options.weight_decay)
         scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda s: lr_factor(s, steps=options.steps, warmup=options.warmup,
@@ -300,7 +331,7 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
         else:
             torch.manual_seed(options.seed + dist.rank)  # dropout
         clip_loss = ClipLoss(model, matcher=HungarianMatcher(), weights=LossWeights(), p_drop=options.p_drop,
-                             p_fp=options.p_fp, bf16=options.bf16)
+                             p_fp=options.p_fp, bf16=options.bf16, aux_head=aux_head, aux_weight=options.aux_weight)
         runner: nn.Module = clip_loss
         if dist.world > 1 or "WORLD_SIZE" in os.environ:
             # find_unused_parameters: a clip without tracks never reaches the LMM or the track embedding.
@@ -308,14 +339,16 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
                 clip_loss, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
                 find_unused_parameters=True)
         set_train_mode(model, options.freeze)
-        losses = _loop(runner, model, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress)
+        losses = _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data,
+                       progress)
         return TrainResult(options.steps, losses)
     finally:
         if torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
 
 
-def _loop(runner, model, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress):
+def _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress):
+    model = clip_loss.model
     losses: list[float] = []
     bar = (click.progressbar(length=options.steps - start, label="train", file=sys.stderr, item_show_func=lambda s: s)
            if progress and dist.main else contextlib.nullcontext(None))
@@ -326,7 +359,7 @@ def _loop(runner, model, dataset, optimizer, scheduler, rng, dist, out, options,
             optimizer.zero_grad(set_to_none=True)
             loss, stats = runner(clip, rng)
             loss.backward()
-            grad_norm = float(nn.utils.clip_grad_norm_(model.parameters(), options.grad_clip))
+            grad_norm = float(nn.utils.clip_grad_norm_(clip_loss.parameters(), options.grad_clip))
             optimizer.step()
             scheduler.step()
             losses.append(stats["loss"])
@@ -334,7 +367,10 @@ def _loop(runner, model, dataset, optimizer, scheduler, rng, dist, out, options,
                 shown.update(1, f"step {step + 1} loss {stats['loss']:.3f} (cls {stats['cls']:.3f} "
                                 f"box {stats['box']:.3f}) |g| {grad_norm:.1f}")
             if (step + 1) % options.save_every == 0 or step + 1 == options.steps:
-                _save(out, model, optimizer, scheduler, rng, dist, options, step + 1, stats, data)
+                _save(out, clip_loss, optimizer, scheduler, rng, dist, options, step + 1, stats, data)
+            if options.snapshot_every and (step + 1) % options.snapshot_every == 0 and dist.main:
+                save_checkpoint(out.with_name(f"{out.stem}.step{step + 1}{out.suffix}"), model, model.config,
+                                meta=_meta(options, step + 1, stats, data))
     return losses
 
 
@@ -347,7 +383,12 @@ def _gather(obj) -> list:
     return objs
 
 
-def _save(out, model, optimizer, scheduler, rng, dist, options, step, stats, data) -> None:
+def _meta(options: TrainOptions, step: int, stats: dict, data) -> dict:
+    return {"created_by": "startrack train", "step": step, "steps": options.steps, "data": str(data),
+            "loss": stats["loss"], "torch_version": str(torch.__version__)}
+
+
+def _save(out, clip_loss, optimizer, scheduler, rng, dist, options, step, stats, data) -> None:
     """Atomic checkpoint with everything --resume needs to continue bit for bit (on the same hardware)."""
     numpy_rngs, torch_rngs = _gather(rng.bit_generator.state), _gather(torch.get_rng_state())
     cuda_rngs = _gather(torch.cuda.get_rng_state(dist.device) if dist.device.type == "cuda" else None)
@@ -357,6 +398,7 @@ def _save(out, model, optimizer, scheduler, rng, dist, options, step, stats, dat
                    "scheduler": scheduler.state_dict(), "numpy_rng": numpy_rngs, "torch_rng": torch_rngs,
                    "cuda_rng": cuda_rngs,
                    "world_size": dist.world}
-    meta = {"created_by": "startrack train", "step": step, "steps": options.steps, "data": str(data),
-            "loss": stats["loss"], "torch_version": str(torch.__version__)}
-    save_checkpoint(out, model, model.config, meta=meta, train=train_state)
+    if clip_loss.aux_head is not None:
+        train_state["aux_head"] = {k: v.detach().cpu().clone() for k, v in clip_loss.aux_head.state_dict().items()}
+    save_checkpoint(out, clip_loss.model, clip_loss.model.config, meta=_meta(options, step, stats, data),
+                    train=train_state)

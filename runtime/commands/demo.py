@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -22,17 +23,18 @@ HELD_OUT_SEED = 1000  # training scenes use small seeds (scripts/train_tiny.sh: 
 
 @click.command("demo")
 @click.option("--out", default="demo", show_default=True, type=click.Path(file_okay=False),
-              help="Folder for the scene, tracks.json, metrics.json and demo.mp4.")
+              help="Folder for the scene, tracks.json, metrics.json and video.mp4.")
 @click.option("--onnx", "onnx_dir", default=str(SHIPPED), show_default=True,
               help="Artifacts directory to run (the shipped tiny model by default).")
-@click.option("--frames", type=click.IntRange(min=2), default=20, show_default=True)
+@click.option("--frames", type=click.IntRange(min=2), default=20, show_default=True,
+              help="Length of the held-out scene in keyframes (0.5 s apart).")
 @click.option("--seed", type=click.IntRange(min=0), default=HELD_OUT_SEED, show_default=True,
               help="Synthetic world seed; the default is held out from training.")
 @click.option("--video/--no-video", default=True, show_default=True, help="Also render demo.mp4.")
 @user_errors
 def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool):
     """Synthesize a held-out scene, track it with the ONNX graphs, score it with the official nuScenes metrics,
-    and render the result."""
+    and render the result. Exit 1 when nothing was tracked (2 stays for bad input)."""
     if not (Path(onnx_dir) / "manifest.json").is_file():
         raise InputError(onnx_dir, "--onnx", "no manifest.json: no model is shipped there yet; train one "
                                              "(scripts/train_tiny.sh) and `startrack export` it, then pass --onnx")
@@ -48,10 +50,12 @@ def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool):
                err=True)
     if boxes:
         click.echo(format_metrics_table(evaluate(out_dir / "tracks.json", [scene_dir], out_dir / "metrics.json")))
-    else:
-        click.echo("nothing tracked: the devkit cannot score an empty submission", err=True)
     if video:
         with click.progressbar(length=len(scene.frames), label="rendering",
                                file=click.get_text_stream("stderr")) as bar:
-            render_video(scene, results, out_dir / "demo.mp4", on_frame=lambda: bar.update(1))
-        click.echo(f"video: {out_dir / 'demo.mp4'}", err=True)
+            render_video(scene, results, out_dir / "video.mp4", on_frame=lambda: bar.update(1))
+    written = ["tracks.json"] + (["metrics.json"] if boxes else []) + (["video.mp4"] if video else [])
+    click.echo(f"wrote {', '.join(str(out_dir / name) for name in written)} (scene: {scene_dir})")
+    if not boxes:
+        click.echo(f"error: the model tracked nothing on {scene.name}, so there is nothing to score", err=True)
+        sys.exit(1)

@@ -28,12 +28,17 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
 @click.option("--freeze", multiple=True, type=click.Choice(FREEZE_CHOICES),
               help="Keep a part fixed (repeatable): backbone (+FPN), lmm, track_embedding.")
 @click.option("--save-every", default=200, show_default=True, type=int, help="Write --out every this many steps.")
+@click.option("--aux-weight", default=0.0, show_default=True, type=float,
+              help="Weight of the training-only dense auxiliary loss (heatmap, depth, offset of projected box "
+                   "centres on the first FPN level); 0 turns it off. Never part of an exported graph.")
+@click.option("--snapshot-every", default=0, show_default=True, type=int,
+              help="Also write a model-only OUT_STEM.stepN.pt every this many steps (learning curves); 0 = never.")
 @click.option("--pretrain-lmm", is_flag=True,
               help="Instead of training: fit only the LMM of --init to its tracker's next-frame queries (paper IV-A).")
 @user_errors
 def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, resume: bool, steps: int,
           lr: float | None, clip_len: int, seed: int, threads: int | None, bf16: bool, freeze: tuple[str, ...],
-          save_every: int, pretrain_lmm: bool):
+          save_every: int, aux_weight: float, snapshot_every: int, pretrain_lmm: bool):
     """Train a STAR-Track checkpoint (MUTR3D clip training), or pretrain its latent motion model."""
     lr = lr if lr is not None else (1e-3 if pretrain_lmm else 2e-4)
     checks = [("--steps", steps >= 1, f"must be >= 1, got {steps}"),
@@ -42,6 +47,8 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
               ("--seed", seed >= 0, f"must be >= 0, got {seed}"),
               ("--threads", threads is None or threads >= 1, f"must be >= 1, got {threads}"),
               ("--save-every", save_every >= 1, f"must be >= 1, got {save_every}"),
+              ("--aux-weight", aux_weight >= 0, f"must be >= 0, got {aux_weight}"),
+              ("--snapshot-every", snapshot_every >= 0, f"must be >= 0, got {snapshot_every}"),
               ("--init", not (resume and init_ckpt), "cannot be combined with --resume"),
               ("--pretrain-lmm", not pretrain_lmm or (init_ckpt and not resume),
                "needs --init (a trained checkpoint) and no --resume")]
@@ -68,7 +75,7 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
     if cfg is None and init_ckpt is None and not resume:
         cfg = preset("tiny")
     options = TrainOptions(steps=steps, lr=lr, clip_len=clip_len, seed=seed, bf16=bf16, save_every=save_every,
-                           freeze=tuple(freeze))
+                           freeze=tuple(freeze), aux_weight=aux_weight, snapshot_every=snapshot_every)
     result = run_train(data=data, out=out, options=options, config=cfg, init=init_ckpt, resume=resume)
     if result.losses:
         click.echo(f"wrote {out}: step {result.step}, last loss {result.losses[-1]:.4f}")

@@ -19,8 +19,20 @@ def test_demo_tracks_scores_and_renders_a_held_out_scene(tmp_path):
     metrics = json.loads((tmp_path / "demo" / "metrics.json").read_text())
     assert {"amota", "recall", "ids"} <= set(metrics)
     assert "overall" in r.stdout
-    video = cv2.VideoCapture(str(tmp_path / "demo" / "demo.mp4"))
+    for name in ("tracks.json", "metrics.json", "video.mp4"):
+        assert str(tmp_path / "demo" / name) in r.stdout  # it says where everything is
+    video = cv2.VideoCapture(str(tmp_path / "demo" / "video.mp4"))
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+
+
+def test_demo_that_tracks_nothing_exits_1_after_writing_the_empty_tracks(tmp_path):
+    artifacts = export(make_checkpoint(tmp_path / "x.pt", TINY), tmp_path / "art")  # untrained: scores ~0.01
+    r = cli("demo", "--onnx", artifacts, "--out", tmp_path / "demo", "--frames", "2", "--no-video")
+    assert r.returncode == 1, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("error: the model tracked nothing")
+    results = read_submission(tmp_path / "demo" / "tracks.json")["results"]
+    assert len(results) == 2 and not any(results.values())
+    assert not (tmp_path / "demo" / "metrics.json").exists()
 
 
 def test_demo_without_artifacts_says_so_in_one_line(tmp_path):

@@ -18,12 +18,12 @@ from small_model_setup import SMALL, randomize
 from startrack_model import train as train_module
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
-from startrack_model.clip_dataset import ClipFrame, FrameTargets
+from startrack_model.clip_dataset import ClipDataset, ClipFrame, FrameTargets
 from startrack_model.decoder import DecoderLayers
 from startrack_model.eager_graphs import EagerGraphs
 from startrack_model.lmm_pretrain import collect_pairs, fit_lmm
 from startrack_model.losses import LossWeights
-from startrack_model.matcher import HungarianMatcher
+from startrack_model.matcher import HungarianMatcher, assign_targets
 from startrack_model.train import ClipLoss, TrainOptions, TrainTracks, clip_index, train
 
 SIX_CAMS = dataclasses.replace(SMALL, name="unit6", num_cams=6, image_width=112)  # the synth rig has six cameras
@@ -80,29 +80,101 @@ def test_carried_tracks_move_exactly_as_the_inference_tracker_moves_them():
     assert carried.instances == list("abcd")
 
 
-def test_selected_tracks_keep_their_instance_then_drop_and_false_positives():
+def test_selected_tracks_keep_their_instance_absent_or_not_then_drop_and_false_positives():
     torch.manual_seed(0)
     model = build_model(SMALL)
-    q, d, n, c = SMALL.num_queries, SMALL.num_layers, SMALL.num_queries + 1, SMALL.embed_dims
+    q, d, n, c = SMALL.num_queries, SMALL.num_layers, SMALL.num_queries + 4, SMALL.embed_dims
     out = DecoderLayers(torch.randn(d, n, c), torch.rand(d, n, 3), torch.zeros(d, n, 7), torch.zeros(d, n, 10))
     boxes = np.zeros((n, 10), np.float32)
     boxes[:q, 0] = np.arange(q) * 10.0  # detection i at x = 10 i metres
-    boxes[q] = [21.0, 0, 0, 0, 0, 0, 0, 1, 3.0, -1.0]  # the track row, nearest to detection 2
+    boxes[q] = [21.0, 0, 0, 0, 0, 0, 0, 1, 3.0, -1.0]  # track "b", nearest to detection 2
+    boxes[q + 1, 0] = 1.0  # track "c", nearest to detection 0
     target = np.full(n, -1)
-    target[1], target[q] = 0, 1  # detection 1 -> object "a", the track keeps object "b"
-    frame = bare_frame(np.eye(4), 0, instances=("a", "b"))
+    target[1], target[q], target[q + 3] = 0, 1, 2  # detection 1 -> "a", track keeps "b", fp track -> new "d"
+    carried = ["b", "c", "", ""]  # "c" is absent in this frame; the two false positives: one matched, one not
+    frame = bare_frame(np.eye(4), 0, instances=("a", "b", "d"))
     rng = np.random.default_rng(0)
 
-    kept = clip_loss(model).select(out, target, boxes, frame, rng)
-    assert kept.instances == ["b", "a"]  # carried tracks first, then the fresh match
-    np.testing.assert_array_equal(kept.query.numpy(), out.query[-1, [q, 1]].numpy())
-    np.testing.assert_array_equal(kept.ref, out.ref[-1, [q, 1]].numpy())
-    np.testing.assert_array_equal(kept.velocity, [[3.0, -1.0], [0.0, 0.0]])
+    kept = clip_loss(model).select(out, target, boxes, frame, rng, carried)
+    # real tracks first (the absent one too), then the false positive that found an object, then fresh matches
+    assert kept.instances == ["b", "c", "d", "a"]
+    np.testing.assert_array_equal(kept.query.detach().numpy(), out.query[-1, [q, q + 1, q + 3, 1]].numpy())
+    np.testing.assert_array_equal(kept.ref, out.ref[-1, [q, q + 1, q + 3, 1]].numpy())
+    np.testing.assert_array_equal(kept.velocity, [[3.0, -1.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
 
-    with_fp = clip_loss(model, p_fp=1.0).select(out, target, boxes, frame, rng)
-    assert with_fp.instances == ["b", "a", "", ""]  # the free detections nearest to each track: 2 then 0
-    np.testing.assert_array_equal(with_fp.query.numpy(), out.query[-1, [q, 1, 2, 0]].numpy())
-    assert clip_loss(model, p_drop=1.0, p_fp=1.0).select(out, target, boxes, frame, rng).instances == []
+    with_fp = clip_loss(model, p_fp=1.0).select(out, target, boxes, frame, rng, carried)
+    assert with_fp.instances == ["b", "c", "d", "a", "", "", "", ""]  # the free detection nearest to each
+    np.testing.assert_array_equal(with_fp.query.detach().numpy(),
+                                  out.query[-1, [q, q + 1, q + 3, 1, 2, 0, 3, 4]].numpy())
+    assert clip_loss(model, p_drop=1.0, p_fp=1.0).select(out, target, boxes, frame, rng, carried).instances == []
+
+
+def test_a_false_positive_track_may_match_an_object_that_appears_a_real_one_waits_for_its_own():
+    q = 3
+    targets = FrameTargets(np.array([[0.0] * 10, [50.0] + [0.0] * 9], np.float32), np.zeros(2, np.int64),
+                           ("old", "new"))
+    logits = np.full((q + 2, 7), -5.0)
+    boxes = np.full((q + 2, 10), 30.0, np.float32)  # the detections are far from both objects
+    boxes[q + 1] = [50.0] + [0.0] * 9  # the false-positive track sits on the object that appeared
+    target = assign_targets(HungarianMatcher(), logits, boxes, q, ["gone", ""], targets)
+    assert target[q] == -1  # the real track's object is absent: no object, and no other object is given to it
+    assert target[q + 1] == 1  # Hungarian picks the false-positive slot for "new"
+    assert sorted(target[:q].tolist()) == [-1, -1, 0]  # "old" (no track claims it) goes to a detection
+
+
+def hand_clip(data, per_frame):
+    """The fixture scene's 3 frames (real images) with hand-made targets: per frame, (instance, x, y) cars."""
+    def targets(objects):
+        boxes = [[x, y, 0.8, np.log(1.8), np.log(4.0), np.log(1.6), 0.0, 1.0, 0.0, 0.0] for _, x, y in objects]
+        return FrameTargets(np.asarray(boxes, np.float32).reshape(-1, 10), np.zeros(len(objects), np.int64),
+                            tuple(inst for inst, _, _ in objects))
+
+    frames = ClipDataset([read_scene(next(data.iterdir()))], SIX_CAMS, 3)[0]
+    return [dataclasses.replace(f, targets=targets(objects)) for f, objects in zip(frames, per_frame)]
+
+
+def recorded(monkeypatch, name):
+    """Replace train_module.<name> by a wrapper that records every result; -> the list of results."""
+    calls, real = [], getattr(train_module, name)
+
+    def wrapper(*args, **kwargs):
+        calls.append((args, real(*args, **kwargs)))
+        return calls[-1][1]
+
+    monkeypatch.setattr(train_module, name, wrapper)
+    return calls
+
+
+def test_an_object_hidden_in_the_middle_frame_is_matched_to_the_same_track_query_in_frame_3(data, monkeypatch):
+    calls = recorded(monkeypatch, "assign_targets")
+    torch.manual_seed(0)
+    clip = hand_clip(data, [[("x", 10.0, 2.0)], [], [("x", 11.0, 2.0), ("y", -8.0, 3.0)]])
+    clip_loss(build_model(SIX_CAMS)).forward(clip, np.random.default_rng(0))
+    q, d = SIX_CAMS.num_queries, SIX_CAMS.num_layers
+    assert len(calls) == 3 * d
+    (_, _, _, _, tracks1, _), target1 = calls[d - 1][0], calls[d - 1][1]  # frame 1, last layer
+    assert tracks1 == [] and sorted(target1.tolist()) == [-1] * (q - 1) + [0]
+    (_, _, _, _, tracks2, _), target2 = calls[2 * d - 1]
+    assert tracks2 == ["x"] and target2[q] == -1  # hidden: the track stays, supervised as "no object"
+    (_, _, _, _, tracks3, frame3), target3 = calls[3 * d - 1]
+    assert tracks3 == ["x"] and target3[q] == frame3.instances.index("x") == 0  # back: the same track query
+    assert sorted(target3[:q].tolist()) == [-1] * (q - 1) + [1]  # only "y" goes to a fresh detection
+
+
+def test_the_frame_3_loss_reaches_the_frame_2_decoder_output_query(data, monkeypatch):
+    torch.manual_seed(0)
+    model = build_model(SIX_CAMS)
+    outs, real_decode = [], model.decode
+    monkeypatch.setattr(model, "decode", lambda *args: outs.append(real_decode(*args)) or outs[-1])
+    losses = recorded(monkeypatch, "layer_losses")
+    clip = hand_clip(data, [[("x", 10.0, 2.0)], [("x", 10.5, 2.0)], [("x", 11.0, 2.0)]])
+    clip_loss(model).forward(clip, np.random.default_rng(0))
+    d, q = SIX_CAMS.num_layers, SIX_CAMS.num_queries
+    frame3_loss = sum(cls + box for _, (cls, box) in losses[2 * d:])
+    (grad,) = torch.autograd.grad(frame3_loss, outs[1].query, allow_unused=True)  # frame 2's [D, N, C]
+    assert grad is not None
+    reached = np.flatnonzero(grad.abs().sum(dim=2).flatten().numpy()).tolist()
+    assert reached == [(d - 1) * (q + 1) + q]  # exactly the last layer's row of x's track, the one carried
 
 
 def test_clip_order_is_a_seeded_permutation_per_epoch():

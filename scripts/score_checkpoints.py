@@ -1,0 +1,133 @@
+"""Score checkpoints on annotated scenes with the official metrics, at one or more tracker thresholds: the
+learning curves and the threshold choice of the model card (artifacts/README.md) come from here.
+
+    python scripts/score_checkpoints.py --scenes runs/tiny/val --out curve.json runs/tiny/stage1.step*.pt \
+        [--thresholds 0.4/0.35 --thresholds 0.3/0.25] [--plot curve.png --label-from-dir]
+
+Each checkpoint's backbone runs once per frame; every threshold pair then replays the tracker loop over those
+features (eager torch, the same loop as `startrack track`). Rows are appended to --out (JSON list), one per
+checkpoint and threshold pair, with the overall and per-class metrics."""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import tempfile
+from pathlib import Path
+
+import click
+import numpy as np
+import torch
+
+from runtime.atomic_io import write_json_atomic
+from runtime.evaluate import TABLE_COLUMNS, evaluate, find_scene_dirs
+from runtime.preprocess import preprocess_frame
+from runtime.scene import read_scene
+from runtime.submission import write_submission
+from runtime.tracker import Tracker, TrackerThresholds
+from startrack_model.checkpoint import load_checkpoint, read_checkpoint
+from startrack_model.eager_graphs import EagerGraphs
+
+KEYS = [key for _, key, _ in TABLE_COLUMNS]
+
+
+class CachedBackbone(EagerGraphs):
+    """EagerGraphs whose backbone returns features computed beforehand, in call order."""
+
+    def __init__(self, model, feats: list[list[np.ndarray]]):
+        super().__init__(model)
+        self.feats = feats
+        self.calls = 0
+
+    def backbone(self, images):
+        self.calls += 1
+        return self.feats[self.calls - 1]
+
+
+def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Path) -> list[dict]:
+    model, _, _ = load_checkpoint(ckpt)
+    graphs = EagerGraphs(model)
+    per_scene = []
+    for scene in scenes:
+        frames = [preprocess_frame(scene, fr, graphs.config) for fr in scene.frames]
+        per_scene.append((scene, frames, [graphs.backbone(images) for images, _ in frames]))
+    rows = []
+    for th in thresholds:
+        paths, boxes = [], 0
+        for scene, frames, feats in per_scene:
+            tracker = Tracker(CachedBackbone(model, feats), th)
+            results = {fr.token: tracker.step(images, e2i, fr.ego_to_world, fr.timestamp_us, sample_token=fr.token)
+                       for fr, (images, e2i) in zip(scene.frames, frames)}
+            paths.append(tmp / f"{scene.name}.json")
+            write_submission(paths[-1], results)
+            boxes += sum(map(len, results.values()))
+        row = {"checkpoint": str(ckpt), "step": int(read_checkpoint(ckpt)["meta"].get("step", 0)),
+               "birth": th.birth, "keep": th.keep, "boxes": boxes}
+        if boxes:
+            summary = evaluate(paths, [s.root for s in scenes])
+            row.update({k: _num(summary[k]) for k in KEYS})
+            row["per_class"] = {k: {c: _num(v) for c, v in summary["label_metrics"][k].items()} for k in KEYS}
+        else:
+            row.update({k: None for k in KEYS})
+        rows.append(row)
+        click.echo(f"{ckpt.name} step {row['step']} birth {th.birth} keep {th.keep}: "
+                   + " ".join(f"{k} {row[k]}" for k in ("amota", "recall", "mota", "ids")), err=True)
+    return rows
+
+
+def _num(x):
+    x = float(x)
+    return None if np.isnan(x) else x
+
+
+def plot(rows: list[dict], path: Path, label_of) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(f"{label_of(r)} @ {r['birth']}/{r['keep']}", []).append(r)
+    for name, rs in sorted(groups.items()):
+        rs = sorted(rs, key=lambda r: r["step"])
+        for ax, key in zip(axes, ("amota", "recall")):
+            ax.plot([r["step"] for r in rs], [r[key] or 0.0 for r in rs], marker="o", label=name)
+    for ax, key in zip(axes, ("AMOTA", "RECALL")):
+        ax.set_xlabel("optimiser step")
+        ax.set_ylabel(key)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+@click.command()
+@click.argument("checkpoints", nargs=-1, required=True)
+@click.option("--scenes", required=True, multiple=True, help="Annotated scene directories or folders of them.")
+@click.option("--out", required=True, help="JSON list of rows; new rows are appended.")
+@click.option("--thresholds", "pairs", multiple=True, default=("0.4/0.35",), show_default=True,
+              help="birth/keep, repeatable.")
+@click.option("--threads", default=2, show_default=True)
+@click.option("--plot", "plot_path", default=None, help="Also draw AMOTA and recall against the step (PNG).")
+@click.option("--label-from-dir", is_flag=True, help="Label curves by the checkpoint's folder (one per arm).")
+def main(checkpoints, scenes, out, pairs, threads, plot_path, label_from_dir):
+    torch.set_num_threads(threads)
+    thresholds = [TrackerThresholds(birth=float(b), keep=float(k)) for b, k in (p.split("/") for p in pairs)]
+    scene_objs = [read_scene(d) for d in find_scene_dirs(scenes)]
+    out_path = Path(out)
+    rows = json.loads(out_path.read_text()) if out_path.exists() else []
+    with tempfile.TemporaryDirectory() as tmp:
+        for ckpt in checkpoints:
+            rows += score(Path(ckpt), scene_objs, thresholds, Path(tmp))
+            write_json_atomic(out_path, rows, indent=1)
+    if plot_path:
+        label_of = (lambda r: Path(r["checkpoint"]).parent.name) if label_from_dir else (
+            lambda r: re.sub(r"\.step\d+", "", Path(r["checkpoint"]).stem))
+        plot(rows, Path(plot_path), label_of)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

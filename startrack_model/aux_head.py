@@ -1,0 +1,90 @@
+"""Training-only dense supervision of the backbone (CenterNet style, as in StreamPETR's focal head and BEVFormer
+v2's perspective loss): per camera, a heatmap of the projected 3D box centres per class, their log depth and
+sub-cell offset, read from one FPN level. It belongs to the trainer, never to StarTrack or an exported graph."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+MIN_DEPTH = 0.5  # metres: centres nearer than this (or behind) the camera are not drawn
+
+
+class DenseAuxHead(nn.Module):
+    """feat [V, C, H, W] -> heatmap logits [V, K, H, W], log depth [V, 1, H, W], offset [V, 2, H, W]."""
+
+    def __init__(self, *, in_channels: int, num_classes: int, hidden: int = 64, prior_prob: float = 0.01):
+        super().__init__()
+        self.stem = nn.Sequential(nn.Conv2d(in_channels, hidden, 3, padding=1), nn.ReLU(inplace=True))
+        self.heatmap = nn.Conv2d(hidden, num_classes, 1)
+        self.depth = nn.Conv2d(hidden, 1, 1)
+        self.offset = nn.Conv2d(hidden, 2, 1)
+        nn.init.constant_(self.heatmap.bias, -math.log((1.0 - prior_prob) / prior_prob))
+
+    def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x = self.stem(feat)
+        return self.heatmap(x), self.depth(x), self.offset(x)
+
+
+def dense_targets(boxes: np.ndarray, labels: np.ndarray, ego_to_img: np.ndarray, *, image_hw: tuple[int, int],
+                  feat_hw: tuple[int, int], num_classes: int) -> dict[str, np.ndarray]:
+    """Ego-frame box codes [M, 10] with labels [M], projections ego_to_img [V, 4, 4] at the model's input size ->
+    heatmap [V, K, h, w] (Gaussian peaks of 1 at each projected centre), and per centre cell: index [P, 3]
+    (camera, row, col), log_depth [P], offset [P, 2] in cells. A centre falls on a cell of every camera it
+    projects into; the Gaussian's sigma follows the box's projected size (CenterNet)."""
+    v_count = len(ego_to_img)
+    (img_h, img_w), (h, w) = image_hw, feat_hw
+    heat = np.zeros((v_count, num_classes, h, w), np.float32)
+    index, log_depth, offset = [], [], []
+    if len(boxes):
+        centres = np.concatenate([boxes[:, :3], np.ones((len(boxes), 1))], axis=1)  # [M, 4]
+        extent = np.exp(boxes[:, 3:6]).max(axis=1)  # [M] largest of w, l, h in metres
+        proj = np.einsum("vij,mj->vmi", ego_to_img.astype(np.float64), centres)  # [V, M, 4]
+        ys, xs = np.mgrid[0:h, 0:w]  # [h, w]
+        for v in range(v_count):
+            for m in range(len(boxes)):
+                d = proj[v, m, 2]
+                if d < MIN_DEPTH:
+                    continue
+                u, vv = proj[v, m, 0] / d * w / img_w, proj[v, m, 1] / d * h / img_h  # in cells
+                if not (0.0 <= u < w and 0.0 <= vv < h):
+                    continue
+                size_cells = ego_to_img[v, 0, 0] * extent[m] / d * w / img_w
+                sigma = max(0.6, size_cells / 6.0)
+                col, row = int(u), int(vv)
+                g = np.exp(-((xs - col) ** 2 + (ys - row) ** 2) / (2.0 * sigma * sigma))
+                heat[v, labels[m]] = np.maximum(heat[v, labels[m]], g)
+                index.append((v, row, col))
+                log_depth.append(math.log(d))
+                offset.append((u - col, vv - row))
+    return {"heatmap": heat, "index": np.asarray(index, np.int64).reshape(-1, 3),
+            "log_depth": np.asarray(log_depth, np.float32), "offset": np.asarray(offset, np.float32).reshape(-1, 2)}
+
+
+def centernet_focal_loss(logits: torch.Tensor, target: torch.Tensor, *, alpha: float = 2.0,
+                         beta: float = 4.0) -> torch.Tensor:
+    """Penalty-reduced focal loss (CenterNet, Zhou et al. 2019) summed over all cells, divided by the peaks."""
+    p = torch.sigmoid(logits).clamp(1e-4, 1.0 - 1e-4)
+    pos = target.eq(1.0)
+    pos_loss = -(torch.log(p) * (1.0 - p) ** alpha)[pos].sum()
+    neg_loss = -(torch.log(1.0 - p) * p ** alpha * (1.0 - target) ** beta)[~pos].sum()
+    return (pos_loss + neg_loss) / max(1, int(pos.sum()))
+
+
+def dense_aux_loss(head: DenseAuxHead, feat: torch.Tensor, targets: dict[str, np.ndarray], *,
+                   depth_weight: float = 0.1, offset_weight: float = 0.1) -> torch.Tensor:
+    """feat [V, C, h, w] (the level the targets were drawn for) -> heatmap focal + weighted L1 on log depth and
+    offset at the centre cells; float32 whatever the autocast."""
+    heat, depth, off = (x.float() for x in head(feat))
+    loss = centernet_focal_loss(heat, torch.from_numpy(targets["heatmap"]).to(feat.device))
+    idx = targets["index"]
+    if len(idx):
+        v, r, c = (torch.from_numpy(idx[:, i]).to(feat.device) for i in range(3))
+        pred_depth = depth[v, 0, r, c]  # [P]
+        pred_off = off[v, :, r, c]  # [P, 2]
+        loss = loss + depth_weight * torch.abs(pred_depth - torch.from_numpy(targets["log_depth"])).mean()
+        loss = loss + offset_weight * torch.abs(pred_off - torch.from_numpy(targets["offset"])).mean()
+    return loss

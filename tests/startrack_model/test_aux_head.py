@@ -1,0 +1,77 @@
+"""The training-only dense auxiliary head: exact targets for a hand-placed box, a loss that trains it, and no
+trace of it in the model-only checkpoint or the exported graphs."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from runtime.model_config import TRACKING_CLASSES
+from small_model_setup import rig
+from startrack_model.aux_head import DenseAuxHead, centernet_focal_loss, dense_aux_loss, dense_targets
+from startrack_model.builder import build_model
+from startrack_model.checkpoint import load_checkpoint, read_checkpoint
+from startrack_model.train import TrainOptions, train
+from test_train import SIX_CAMS, data, one_thread  # noqa: F401 - fixtures
+
+W, H = 96, 64  # small_model_setup.rig: focal W / 2 = 48 at the image centre
+
+
+def car_at(x, y, z=0.0, size=(2.0, 4.0, 1.5)):
+    return np.array([[x, y, z, *np.log(size), 0.0, 1.0, 0.0, 0.0]], np.float32)
+
+
+def test_a_box_ahead_peaks_at_its_projected_cell_with_its_depth_and_offset():
+    e2i = rig().astype(np.float64)  # camera 0 forward, camera 1 backward
+    # 10 m ahead, 1 m left: u = 48 - 48 * 1 / 10 = 43.2 px, v = 32 px; cells of 8 px -> (5.4, 4.0)
+    t = dense_targets(car_at(10.0, 1.0), np.array([2]), e2i, image_hw=(H, W), feat_hw=(H // 8, W // 8),
+                      num_classes=len(TRACKING_CLASSES))
+    assert t["heatmap"].shape == (2, 7, 8, 12)
+    np.testing.assert_array_equal(t["index"], [[0, 4, 5]])  # camera 0 only: it is behind camera 1
+    assert t["heatmap"][0, 2, 4, 5] == 1.0 and t["heatmap"][1].max() == 0.0
+    assert t["heatmap"][0, [0, 1, 3, 4, 5, 6]].max() == 0.0  # only its class
+    np.testing.assert_allclose(t["log_depth"], [math.log(10.0)], rtol=1e-6)
+    np.testing.assert_allclose(t["offset"], [[0.4, 0.0]], atol=1e-5)
+    nothing = dense_targets(car_at(0.2, 0.0), np.array([0]), e2i, image_hw=(H, W), feat_hw=(8, 12), num_classes=7)
+    assert nothing["heatmap"].max() == 0.0 and len(nothing["index"]) == 0  # nearer than MIN_DEPTH to both
+
+
+def test_the_focal_loss_is_zero_only_for_a_perfect_heatmap_and_the_head_learns_it():
+    target = torch.zeros(1, 1, 4, 4)
+    target[0, 0, 1, 2] = 1.0
+    perfect = torch.where(target > 0, torch.tensor(20.0), torch.tensor(-20.0))
+    assert float(centernet_focal_loss(perfect, target)) < 1e-6
+    assert float(centernet_focal_loss(torch.zeros(1, 1, 4, 4), target)) > 0.1
+
+    torch.manual_seed(0)
+    head = DenseAuxHead(in_channels=8, num_classes=7, hidden=16)
+    feat = torch.randn(2, 8, 8, 12)
+    t = dense_targets(car_at(10.0, 1.0), np.array([2]), rig().astype(np.float64), image_hw=(H, W), feat_hw=(8, 12),
+                      num_classes=7)
+    opt = torch.optim.Adam(head.parameters(), lr=1e-2)
+    first = float(dense_aux_loss(head, feat, t).detach())
+    for _ in range(60):
+        opt.zero_grad()
+        loss = dense_aux_loss(head, feat, t)
+        loss.backward()
+        opt.step()
+    assert float(loss.detach()) < 0.2 * first
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_the_head_lives_in_the_training_state_only(data, tmp_path):  # noqa: F811
+    out = tmp_path / "ckpt.pt"
+    train(data=data, out=out, config=SIX_CAMS, progress=False,
+          options=TrainOptions(steps=2, lr=1e-3, bf16=False, aux_weight=1.0, save_every=1, snapshot_every=1))
+    obj = read_checkpoint(out)
+    assert set(obj["model"]) == set(build_model(SIX_CAMS).state_dict())  # exactly the exported model's weights
+    assert obj["train"]["aux_head"] and all(k.startswith(("stem.", "heatmap.", "depth.", "offset."))
+                                            for k in obj["train"]["aux_head"])
+    load_checkpoint(out)  # strict: would fail on an extra key
+    snap = read_checkpoint(tmp_path / "ckpt.step1.pt")
+    assert "train" not in snap and snap["meta"]["step"] == 1
+    before = obj["train"]["aux_head"]
+    train(data=data, out=out, options=TrainOptions(steps=3), resume=True, progress=False)
+    after = read_checkpoint(out)["train"]["aux_head"]
+    assert any(not torch.equal(before[k], after[k]) for k in before)  # resumed, and still training the head
