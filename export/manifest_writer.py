@@ -1,4 +1,4 @@
-"""The manifest (format startrack.artifacts/1) of an export, built from what the written .onnx files declare."""
+"""The manifest (format startrack.artifacts/2) of an export, built from what the written .onnx files declare."""
 
 from __future__ import annotations
 

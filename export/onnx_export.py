@@ -12,10 +12,9 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import torch
-from onnx.external_data_helper import uses_external_data
 
 from runtime.errors import InputError
-from runtime.manifest import MIN_OPSET, ROWS_AXIS, TRACK_AXIS, graph_names_io
+from runtime.manifest import MIN_OPSET, ROWS_AXIS, TRACK_AXIS, external_tensor, graph_names_io
 from runtime.model_config import ModelConfig
 
 DEFAULT_OPSET = 18
@@ -121,14 +120,14 @@ def check_graph(name: str, path: Path, cfg: ModelConfig, args: tuple) -> None:
     def fail(problem: str):
         raise ExportCheckError(f"{path.name}: {problem}")
 
+    outside = external_tensor(path.read_bytes())  # the runtime's own check, so both refuse the same files
+    if outside is not None:  # (first: onnx's full check cannot infer shapes through external tensors)
+        fail(f"tensor {outside} uses external data; every graph must be one self-contained file")
     try:
         onnx.checker.check_model(str(path), full_check=True)
     except onnx.checker.ValidationError as e:
         fail(f"onnx.checker: {str(e).splitlines()[0]}")
     model = onnx.load(str(path), load_external_data=False)
-    tensors = list(model.graph.initializer) + [a.t for n in model.graph.node for a in n.attribute if a.HasField("t")]
-    if any(uses_external_data(t) for t in tensors):
-        fail("uses external data; every graph must be one self-contained file")
     input_names, output_names = graph_names_io(cfg.fpn_levels)[name]
     got_in = [i.name for i in model.graph.input]
     got_out = [o.name for o in model.graph.output]

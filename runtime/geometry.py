@@ -3,9 +3,22 @@ the ego and object motions of paper Eq. 1-3, box frame changes and pc_range norm
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 REF_EPS = 1e-5  # reference points stay strictly inside (0, 1) so inverse_sigmoid stays finite
+
+
+def atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """np.arctan2 of float64 arrays, value by value with the C library's atan2, so that the result depends
+    on the values alone. numpy's float64 arctan2 has two loops, SIMD (SVML) and the C library's, which differ
+    in the last bit or two; it takes the second whenever the output buffer lies within the address span of a
+    strided input (a column such as box[:, 6]), and where a fresh output lands depends on the heap: the same
+    boxes gave other bytes from run to run."""
+    y, x = np.broadcast_arrays(np.asarray(y, dtype=np.float64), np.asarray(x, dtype=np.float64))
+    values = map(math.atan2, y.ravel().tolist(), x.ravel().tolist())
+    return np.fromiter(values, dtype=np.float64, count=y.size).reshape(y.shape)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -52,7 +65,7 @@ def yaw_to_quat(yaw: np.ndarray) -> np.ndarray:
 def quat_to_yaw(q: np.ndarray) -> np.ndarray:
     """Quaternion(s) [..., 4] -> yaw [...]: the heading of the rotated x axis in the xy plane (as nuScenes)."""
     rot = quat_to_matrix(q)
-    return np.arctan2(rot[..., 1, 0], rot[..., 0, 0])
+    return atan2(rot[..., 1, 0], rot[..., 0, 0])
 
 
 def yaw_to_matrix(yaw: float) -> np.ndarray:
@@ -135,12 +148,17 @@ def boxes_to_frame(tf: np.ndarray, center: np.ndarray, yaw: np.ndarray,
     velocity [N, 2] only rotate (a velocity is a direction). The new yaw is the rotated heading's angle
     in the xy plane, as nuScenes reads yaw from a quaternion."""
     center = np.asarray(center, dtype=np.float64).reshape(-1, 3)
-    yaw = np.asarray(yaw, dtype=np.float64).reshape(-1)
+    yaw = np.ascontiguousarray(np.asarray(yaw, dtype=np.float64).reshape(-1))  # [N], see atan2: never strided
     velocity = np.asarray(velocity, dtype=np.float64).reshape(-1, 2)
     rot = np.asarray(tf, dtype=np.float64)[:3, :3]
-    heading = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=-1) @ rot.T  # [N, 3]
-    vel3 = np.concatenate([velocity, np.zeros((len(velocity), 1))], axis=-1) @ rot.T  # [N, 3]
-    return transform_points(tf, center), np.arctan2(heading[:, 1], heading[:, 0]), vel3[:, :2]
+    # The x and y rows of rot applied to (cos, sin, 0) and (vx, vy, 0), written out rather than as `@ rot.T`:
+    # a matmul's last bit depends on the number of rows (BLAS takes gemv for one, gemm for more), and a box
+    # must come out the same whatever other boxes share its frame.
+    c, s = np.cos(yaw), np.sin(yaw)
+    vx, vy = velocity[:, 0], velocity[:, 1]
+    heading_x, heading_y = rot[0, 0] * c + rot[0, 1] * s, rot[1, 0] * c + rot[1, 1] * s  # [N], [N]
+    moved = np.stack([rot[0, 0] * vx + rot[0, 1] * vy, rot[1, 0] * vx + rot[1, 1] * vy], axis=-1)  # [N, 2]
+    return transform_points(tf, center), atan2(heading_y, heading_x), moved
 
 
 def boxes_ego_to_world(ego_to_world: np.ndarray, center: np.ndarray, yaw: np.ndarray, velocity: np.ndarray):

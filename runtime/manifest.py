@@ -1,24 +1,35 @@
-"""The artifacts manifest (format startrack.artifacts/1): reading it and verifying every claim it makes
-(graph files, hashes, config, thresholds, and the names/dtypes/shapes of each onnxruntime session).
+"""The artifacts manifest (format startrack.artifacts/2, and /1 still read): reading it and verifying every claim
+it makes (graph files, hashes, config, thresholds, and the names/dtypes/shapes of each onnxruntime session).
 
-Everything here is numpy + onnxruntime + json so a deployment can verify artifacts without torch.
+Everything here is numpy + onnxruntime + json so a deployment can verify artifacts without torch or onnx.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import errno
+import hashlib
+import math
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import onnxruntime as ort
+from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state
 
 from runtime.errors import InputError
-from runtime.fields import Fields, file_sha256, load_json
+from runtime.fields import Fields, load_json, printable
 from runtime.graphs import (BACKBONE_INPUTS, DECODER_EXTRA_INPUTS, DECODER_OUTPUTS, GRAPH_NAMES, LMM_INPUTS,
                             LMM_OUTPUTS, TRACK_EMBEDDING_INPUTS, TRACK_EMBEDDING_OUTPUTS, feature_names)
 from runtime.model_config import BOX_CODE_SIZE, ModelConfig
 from runtime.tracker import TrackerThresholds
 
-MANIFEST_FORMAT = "startrack.artifacts/1"
+MANIFEST_FORMAT = "startrack.artifacts/2"  # what export writes: /1 + thresholds.max_tracks
+MANIFEST_FORMATS = ("startrack.artifacts/1", MANIFEST_FORMAT)  # what the runtime reads
+# The lifecycle fields each format states; /1 had no table size, and reads as TrackerThresholds' default.
+THRESHOLD_FIELDS = {"startrack.artifacts/1": ("birth", "keep", "max_misses"),
+                    MANIFEST_FORMAT: ("birth", "keep", "max_misses", "max_tracks")}
 MANIFEST_FILE = "manifest.json"
 TRACK_AXIS = "T"  # number of tracks, dynamic in every graph that sees tracks
 ROWS_AXIS = "N"  # decoder rows, N = Q + T
@@ -31,6 +42,10 @@ _ORT_DTYPES = {"tensor(float)": "float32", "tensor(uint8)": "uint8", "tensor(int
                "tensor(bool)": "bool"}
 _TOP_KEYS = ("format", "graphs", "axes", "config", "thresholds", "opset", "ir_version", "versions",
              "checkpoint_sha256")
+MAX_FPN_LEVELS = 16  # the decoder's inputs are listed per level; far beyond any FPN
+GRAPH_MAX_BYTES = (1 << 31) - 1  # protobuf's limit: a larger graph would need external data, which is refused
+# onnxruntime's own error types (pybind classes with no common base beside Exception)
+ORT_ERRORS = tuple(v for v in vars(_ort_state).values() if isinstance(v, type) and issubclass(v, Exception))
 
 
 @dataclass(frozen=True)
@@ -61,6 +76,7 @@ class Manifest:
     """A verified manifest; `sessions` holds the onnxruntime session of each graph, created once here."""
 
     root: Path
+    format: str  # one of MANIFEST_FORMATS
     graphs: dict  # name -> GraphSpec, in GRAPH_NAMES order
     config: dict  # ModelConfig.to_dict()
     model_config: ModelConfig
@@ -123,8 +139,9 @@ def provider_list(provider: str) -> list[str]:
 
 
 def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int | None = None) -> Manifest:
-    """Read DIR/manifest.json and verify it: everything that needs no onnxruntime first (format, fields, config,
-    thresholds, files, hashes, shapes against the config), then load each graph once and compare its session."""
+    """Read DIR/manifest.json and verify it: everything that needs no graph file first (format, fields, config,
+    thresholds, shapes against the config), then each graph: its file (a regular file, not a link), its hash,
+    no external data, and the onnxruntime session made from exactly the bytes that were hashed."""
     root = Path(artifacts_dir)
     providers = provider_list(provider)
     if not root.is_dir():
@@ -134,16 +151,13 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
     m = Fields(path)
     m.mapping(data, "<root>")
     fmt = m.get(data, "format")
-    if fmt != MANIFEST_FORMAT:
-        m.fail("format", f"unknown format {fmt!r}, expected {MANIFEST_FORMAT!r}")
+    if fmt not in MANIFEST_FORMATS:
+        m.fail("format", f"unknown format {fmt!r:.60}, expected one of {list(MANIFEST_FORMATS)}")
     m.no_extra(data, set(_TOP_KEYS), "")
     for key in _TOP_KEYS:
         m.get(data, key)
-    try:
-        cfg = ModelConfig.from_dict(data["config"], source=str(path))
-    except (TypeError, ValueError) as e:  # a value of the wrong kind that from_dict does not name
-        m.fail("config", f"invalid ({e})")
-    thresholds = TrackerThresholds.from_dict(data["thresholds"], source=str(path))
+    cfg = _read_config(m, data["config"])
+    thresholds = _read_thresholds(m, data["thresholds"], fmt)
     opset = m.integer(data["opset"], "opset")
     if opset < MIN_OPSET:
         m.fail("opset", f"{opset} is below {MIN_OPSET}; re-export with --opset {MIN_OPSET} or higher")
@@ -159,14 +173,58 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
     if missing:
         m.fail(f"graphs.{missing[0]}", "missing")
     m.no_extra(graphs_raw, set(GRAPH_NAMES), "graphs")
-    graphs = {g: _read_graph(m, root, g, graphs_raw[g], cfg) for g in GRAPH_NAMES}
+    graphs = {g: _read_graph(m, g, graphs_raw[g], cfg) for g in GRAPH_NAMES}
     _check_feature_shapes(m, graphs, cfg.fpn_levels)
 
-    sessions = {g: _open_session(root / graphs[g].file, providers, threads) for g in GRAPH_NAMES}
+    sessions = {}
     for g in GRAPH_NAMES:
-        _check_session(root / graphs[g].file, graphs[g], sessions[g], providers[0])
-    return Manifest(root, graphs, cfg.to_dict(), cfg, thresholds, opset, ir_version, dict(versions),
+        file = root / graphs[g].file
+        sessions[g] = _open_session(file, _read_graph_file(file, graphs[g]), providers, threads)
+        _check_session(file, graphs[g], sessions[g], providers[0])
+    return Manifest(root, fmt, graphs, cfg.to_dict(), cfg, thresholds, opset, ir_version, dict(versions),
                     checkpoint_sha256, provider, sessions)
+
+
+def _read_config(m: Fields, raw) -> ModelConfig:
+    """The model config, each value checked before ModelConfig computes with it: a name, integers >= 1 (num_heads
+    0 would divide by zero), and a pc_range of finite numbers with each minimum below its maximum (a NaN one
+    would normalise every reference point to NaN and cut the boxes)."""
+    m.mapping(raw, "config")
+    for f in dataclasses.fields(ModelConfig):
+        if f.name not in raw:
+            continue  # a missing field without a default is named by from_dict
+        v, where = raw[f.name], f"config.{f.name}"
+        if f.name == "name":
+            m.string(v, where)
+        elif f.name == "pc_range":
+            _check_pc_range(m, v)
+        else:
+            m.integer(v, where, minimum=1)
+            if f.name == "fpn_levels" and v > MAX_FPN_LEVELS:
+                m.fail(where, f"expected at most {MAX_FPN_LEVELS} levels, got {v}")
+    return ModelConfig.from_dict(raw, source=str(m.file))  # names an unknown or a missing field
+
+
+def _check_pc_range(m: Fields, v) -> None:
+    where = "config.pc_range"
+    if not (isinstance(v, list) and len(v) == 6 and all(type(x) in (int, float) for x in v)):
+        m.fail(where, "expected 6 numbers [x0, y0, z0, x1, y1, z1] (metres)")
+    if not all(math.isfinite(x) for x in v):
+        m.fail(where, f"expected finite numbers, got {v}")
+    for axis, lo, hi in zip("xyz", v[:3], v[3:]):
+        if not (lo < hi and math.isfinite(float(hi) - float(lo))):
+            m.fail(where, f"the {axis} range [{lo:g}, {hi:g}] is empty or too large; expected minimum < maximum")
+
+
+def _read_thresholds(m: Fields, raw, fmt: str) -> TrackerThresholds:
+    """The lifecycle as the manifest states it: every field of its format present (TrackerThresholds' defaults
+    are for the command line, not for a manifest that leaves a field out)."""
+    m.mapping(raw, "thresholds")
+    names = THRESHOLD_FIELDS[fmt]
+    m.no_extra(raw, set(names), "thresholds")
+    for name in names:
+        m.get(raw, name, "thresholds")
+    return TrackerThresholds.from_dict(raw, source=str(m.file))
 
 
 def _read_tensors(m: Fields, raw, where: str, names: tuple) -> tuple:
@@ -189,7 +247,7 @@ def _read_tensors(m: Fields, raw, where: str, names: tuple) -> tuple:
     return tuple(out)
 
 
-def _read_graph(m: Fields, root: Path, g: str, raw, cfg: ModelConfig) -> GraphSpec:
+def _read_graph(m: Fields, g: str, raw, cfg: ModelConfig) -> GraphSpec:
     where = f"graphs.{g}"
     m.mapping(raw, where)
     m.no_extra(raw, {"file", "sha256", "inputs", "outputs"}, where)
@@ -211,14 +269,42 @@ def _read_graph(m: Fields, root: Path, g: str, raw, cfg: ModelConfig) -> GraphSp
                 m.fail(f"{w}.shape", f"{_fmt(t.shape)} does not fit the config, expected {_fmt(shape)}")
             if any(e is None and not isinstance(d, int) for d, e in zip(t.shape, shape)):
                 m.fail(f"{w}.shape", f"{_fmt(t.shape)}: feature map sizes must be fixed numbers")
-    path = root / file
-    if not path.is_file():
-        raise InputError(path, "file", f"not found (named by {MANIFEST_FILE} {where}.file)")
-    actual = file_sha256(path)
-    if actual != sha:
-        raise InputError(path, "sha256", f"file hashes to {actual[:16]}..., {MANIFEST_FILE} {where}.sha256 says "
-                                         f"{sha[:16]}... (corrupted or replaced)")
     return spec
+
+
+def _read_graph_file(path: Path, spec: GraphSpec) -> bytes:
+    """The graph's bytes, once: a regular file in the artifacts directory itself (never a symbolic link, which
+    could lead anywhere), hashing to what the manifest says, all its tensors inside it. The session is made from
+    these same bytes, so nothing can be swapped in after the checks."""
+    where = f"{MANIFEST_FILE} graphs.{spec.name}.file"
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)  # a FIFO must not block us
+    except FileNotFoundError:
+        raise InputError(path, "file", f"not found (named by {where})") from None
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise InputError(path, "file", f"is a symbolic link (named by {where}); a graph must be a regular "
+                                           "file inside the artifacts directory") from None
+        raise InputError(path, "file", f"cannot open: {e.strerror}") from None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(path, "file", f"not a regular file (named by {where})")
+        if st.st_size > GRAPH_MAX_BYTES:
+            raise InputError(path, "file", f"{st.st_size} bytes: larger than protobuf's 2 GiB limit")
+        data = f.read(GRAPH_MAX_BYTES + 1)
+    actual = hashlib.sha256(data).hexdigest()
+    if actual != spec.sha256:
+        raise InputError(path, "sha256", f"file hashes to {actual[:16]}..., {MANIFEST_FILE} graphs.{spec.name}.sha256 "
+                                         f"says {spec.sha256[:16]}... (corrupted or replaced)")
+    try:
+        outside = external_tensor(data)
+    except ValueError as e:
+        raise InputError(path, "onnx", f"not an ONNX model: {e}") from None
+    if outside is not None:
+        raise InputError(path, "external_data", f"tensor {outside} keeps its values in another file (ONNX external "
+                                                "data); every graph must be one self-contained file")
+    return data
 
 
 def _check_feature_shapes(m: Fields, graphs: dict, levels: int) -> None:
@@ -229,20 +315,27 @@ def _check_feature_shapes(m: Fields, graphs: dict, levels: int) -> None:
                    f"{_fmt(t.shape)} differs from the backbone's output {t.name} {_fmt(produced[t.name])}")
 
 
-def _open_session(path: Path, providers: list, threads: int | None) -> ort.InferenceSession:
+def _open_session(path: Path, data: bytes, providers: list, threads: int | None) -> ort.InferenceSession:
     opts = ort.SessionOptions()
     if threads is not None:
         opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
-    opts.log_severity_level = 3  # errors only: the warnings are about fused-node fallbacks, not the user's input
+    # fatal only: onnxruntime would log its warnings (fused-node fallbacks) and each error it also raises
+    # (which the caller reports as one line) on stderr
+    opts.log_severity_level = 4
     # Four sessions run one after another: idle workers of one spinning for work would take the cores from
     # the next (measured: the tiny backbone 3x slower in the tracker loop than alone on 2 cores).
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=providers)
-    except Exception as e:  # onnxruntime raises several pybind types (InvalidProtobuf, InvalidGraph, Fail)
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise InputError(path, "onnx", f"onnxruntime cannot load it: {first[:300]}") from None
+        return ort.InferenceSession(data, sess_options=opts, providers=providers)
+    except ORT_ERRORS as e:
+        raise InputError(path, "onnx", f"onnxruntime cannot load it: {first_line(e)}") from None
+
+
+def first_line(e: Exception) -> str:
+    """The first line of an exception's message, at most 300 characters (onnxruntime's span several)."""
+    text = str(e).strip()
+    return text.splitlines()[0][:300] if text else type(e).__name__
 
 
 def _check_session(path: Path, spec: GraphSpec, sess: ort.InferenceSession, provider: str) -> None:
@@ -269,4 +362,89 @@ def _check_session(path: Path, spec: GraphSpec, sess: ort.InferenceSession, prov
 
 
 def _fmt(shape) -> str:
-    return "[" + ", ".join("*" if d is None else str(d) for d in shape) + "]"
+    """A shape for a one-line message: axis names come from the file, so they are escaped."""
+    return "[" + ", ".join("*" if d is None else printable(str(d)) for d in shape) + "]"
+
+
+# ---- external data, found without the onnx package -------------------------------------------------------------
+# Where the ONNX schema (onnx/onnx.proto) holds a TensorProto: message -> {field number: message of that field}.
+# A tensor elsewhere would be a field these messages do not define, which onnxruntime ignores.
+_PROTO_CHILDREN = {
+    "ModelProto": {7: "GraphProto", 20: "TrainingInfoProto", 25: "FunctionProto"},
+    "GraphProto": {1: "NodeProto", 5: "TensorProto", 15: "SparseTensorProto"},
+    "NodeProto": {5: "AttributeProto"},
+    "AttributeProto": {5: "TensorProto", 6: "GraphProto", 10: "TensorProto", 11: "GraphProto",
+                       22: "SparseTensorProto", 23: "SparseTensorProto"},
+    "TrainingInfoProto": {1: "GraphProto", 3: "GraphProto"},
+    "FunctionProto": {7: "NodeProto", 11: "AttributeProto"},
+    "SparseTensorProto": {1: "TensorProto", 2: "TensorProto"},
+    "TensorProto": {},
+}
+_TENSOR_NAME, _TENSOR_EXTERNAL_DATA, _TENSOR_DATA_LOCATION, _LOCATION_EXTERNAL = 8, 13, 14, 1
+
+
+def external_tensor(data: bytes) -> str | None:
+    """The name of the first tensor of a serialised ONNX model that keeps its values outside it (an
+    `external_data` entry, or `data_location` EXTERNAL), or None if there is none.
+
+    It reads the protobuf wire format along every path on which the schema holds a tensor (initializers, sparse
+    initializers, node attributes, subgraphs of If/Loop/Scan, functions, training graphs): onnx is not a runtime
+    dependency, and the check must not rest on what one onnxruntime version happens to refuse (1.32 loads
+    external data that lies beside the model, which the manifest's hash does not cover). Raises ValueError for
+    bytes that are not protobuf."""
+    view = memoryview(data)
+    stack = [("ModelProto", 0, len(view))]
+    while stack:  # depth first in file order; not recursive, as subgraphs may nest as deep as the file is long
+        message, start, end = stack.pop()
+        children = _PROTO_CHILDREN[message]
+        name, external, inner = "", False, []
+        for number, wire, value in _proto_fields(view, start, end):
+            if number in children and wire == 2:
+                inner.append((children[number], *value))
+            elif message == "TensorProto":
+                if number == _TENSOR_EXTERNAL_DATA or (number == _TENSOR_DATA_LOCATION and wire == 0
+                                                       and value == _LOCATION_EXTERNAL):
+                    external = True
+                elif number == _TENSOR_NAME and wire == 2:
+                    name = bytes(view[value[0]:value[1]]).decode("utf-8", "replace")
+        if external:
+            return ascii(name)[1:-1][:80] or "(unnamed)"
+        stack.extend(reversed(inner))
+    return None
+
+
+def _proto_fields(view: memoryview, start: int, end: int):
+    """(field number, wire type, value) of each field of the message in view[start:end]; the value of a
+    varint is the integer, of a length-delimited field its (start, end), of a fixed-size one None."""
+    pos = start
+    while pos < end:
+        key, pos = _varint(view, pos, end)
+        number, wire = key >> 3, key & 7
+        if number == 0:
+            raise ValueError(f"field number 0 at byte {pos}")
+        if wire == 0:
+            value, pos = _varint(view, pos, end)
+        elif wire == 2:
+            size, pos = _varint(view, pos, end)
+            value = (pos, pos + size)
+            pos += size
+        elif wire in (1, 5):
+            value = None
+            pos += 8 if wire == 1 else 4
+        else:  # 3 and 4 are the deprecated groups, which ONNX never writes; 6 and 7 do not exist
+            raise ValueError(f"wire type {wire} at byte {pos}")
+        if pos > end:
+            raise ValueError(f"a field runs past the end of its message (byte {end})")
+        yield number, wire, value
+
+
+def _varint(view: memoryview, pos: int, end: int) -> tuple[int, int]:
+    result = shift = 0
+    while pos < end and shift < 70:
+        byte = view[pos]
+        pos += 1
+        result |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return result, pos
+        shift += 7
+    raise ValueError(f"a varint is truncated or longer than 10 bytes at byte {pos}")

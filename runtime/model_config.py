@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 from runtime.errors import InputError
@@ -53,13 +54,22 @@ class ModelConfig:
         if missing:
             raise InputError(source, f"config.{missing[0]}", "missing")
         kw = dict(d)
+        if not isinstance(kw["name"], str):
+            raise InputError(source, "config.name", "expected a string")
         if "pc_range" in kw:
-            if not (isinstance(kw["pc_range"], (list, tuple)) and len(kw["pc_range"]) == 6):
-                raise InputError(source, "config.pc_range", "expected 6 numbers")
-            kw["pc_range"] = tuple(float(x) for x in kw["pc_range"])
+            r = kw["pc_range"]
+            if not (isinstance(r, (list, tuple)) and len(r) == 6
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in r)):
+                raise InputError(source, "config.pc_range", "expected 6 finite numbers")
+            if not all(r[i] < r[i + 3] for i in range(3)):
+                raise InputError(source, "config.pc_range", "expected [x_min, y_min, z_min, x_max, y_max, z_max]")
+            kw["pc_range"] = tuple(float(x) for x in r)
         for f in dataclasses.fields(cls):
-            if f.name in kw and f.type in ("int", int) and not (isinstance(kw[f.name], int) and not isinstance(kw[f.name], bool)):
-                raise InputError(source, f"config.{f.name}", "expected an integer")
+            if f.name in kw and f.type in ("int", int):
+                if not (isinstance(kw[f.name], int) and not isinstance(kw[f.name], bool)):
+                    raise InputError(source, f"config.{f.name}", "expected an integer")
+                if kw[f.name] < 1:  # every count and size of the model; 0 would divide by zero below
+                    raise InputError(source, f"config.{f.name}", f"expected a positive integer, got {kw[f.name]}")
         cfg = cls(**kw)
         if cfg.embed_dims % cfg.lmm_heads or cfg.embed_dims % cfg.num_heads:
             raise InputError(source, "config.embed_dims", "must be divisible by num_heads and lmm_heads")

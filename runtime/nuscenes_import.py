@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import contextlib
 import io
-import sys
 from pathlib import Path
 
-import click
 import numpy as np
 
+from runtime.progress import progressbar
 from runtime.errors import InputError
 from runtime.geometry import make_transform, quat_to_matrix
 from runtime.model_config import CAMERA_NAMES
@@ -53,7 +52,7 @@ def import_scene(nusc, scene_name: str, out_dir: str | Path, progress: bool = Tr
     cameras = {c: _camera(nusc, samples[0]["data"][c]) for c in cam_names}
     first_calib = {c: nusc.get("sample_data", samples[0]["data"][c])["calibrated_sensor_token"] for c in cam_names}
     frames, annotations = [], {}
-    bar = (click.progressbar(samples, label=f"importing {scene_name}", file=sys.stderr) if progress
+    bar = (progressbar(samples, label=f"importing {scene_name}") if progress
            else contextlib.nullcontext(samples))
     with SceneWriter(out_dir) as writer, bar as items:
         for sample in items:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -112,6 +113,9 @@ class _Tables:
 
 def _add_scene(t: _Tables, scene: Scene, root: Path) -> None:
     name = scene.name
+    if LIDAR in scene.cameras:
+        raise InputError(scene.root / "scene.json", f"cameras.{LIDAR}", "is the name of the nuScenes lidar, which "
+                                                                    "evaluation adds to the rig; rename the camera")
     log_token = token("log", name)
     t.log.append({"token": log_token, "logfile": name, "vehicle": "startrack", "date_captured": "1970-01-01",
                   "location": "startrack"})
@@ -131,17 +135,20 @@ def _add_scene(t: _Tables, scene: Scene, root: Path) -> None:
                          "prev": sample_tokens[i - 1] if i else "",
                          "next": sample_tokens[i + 1] if i + 1 < len(frames) else ""})
         for ch in channels:
+            # Files are named by tokens, never by the scene's own strings (scene name, frame token, camera name):
+            # those may be long (a name holds 255 bytes) or hold "/" and "..", which would leave the dataroot.
+            sd_token = _sample_data_token(name, ch, fr.token)
             if ch == LIDAR:
-                filename, fileformat, width, height = f"samples/{LIDAR}/{name}__{fr.token}.pcd.bin", "pcd", 0, 0
+                filename, fileformat, width, height = f"samples/{LIDAR}/{sd_token}.pcd.bin", "pcd", 0, 0
             else:
                 src = scene.image_path(fr, ch)
                 suffix = src.suffix.lower()
-                filename = f"samples/{ch}/{name}__{fr.token}{suffix}"
+                filename = f"samples/{_sample_dir(ch)}/{sd_token}{suffix}"
                 _link(src, root / filename)
                 fileformat = "png" if suffix == ".png" else "jpg"
                 width, height = scene.cameras[ch].width, scene.cameras[ch].height
             t.sample_data.append({
-                "token": _sample_data_token(name, ch, fr.token), "sample_token": fr.token,
+                "token": sd_token, "sample_token": fr.token,
                 "ego_pose_token": pose_token, "calibrated_sensor_token": calib[ch],
                 "timestamp": int(fr.timestamp_us), "fileformat": fileformat, "is_key_frame": True,
                 "height": height, "width": width, "filename": filename,
@@ -161,6 +168,11 @@ def _calibrated_sensor(t: _Tables, scene_name: str, channel: str, modality: str,
         "translation": np.asarray(sensor_to_ego[:3, 3], dtype=float).tolist(),
         "rotation": matrix_to_quat(sensor_to_ego[:3, :3]).tolist(), "camera_intrinsic": intrinsic})
     return tok
+
+
+def _sample_dir(channel: str) -> str:
+    """samples/<channel> as in nuScenes where the camera name is a plain identifier, else its sensor token."""
+    return channel if re.fullmatch(r"[A-Za-z0-9_]{1,64}", channel) else sensor_token(channel)
 
 
 def _sample_data_token(scene_name: str, channel: str, sample_token: str) -> str:

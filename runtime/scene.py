@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import shutil
+import struct
+import sys
+import tempfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,12 +18,21 @@ import numpy as np
 
 from runtime.atomic_io import atomic_dir
 from runtime.errors import InputError
-from runtime.fields import Fields, load_json
+from runtime.fields import (ROOT_FIELD, Fields, key_name, load_json, open_regular_file, printable,
+                            read_regular_file)
 from runtime.model_config import TRACKING_CLASSES
 
 SCENE_FORMAT = "startrack.scene/1"
 ANNOTATIONS_FORMAT = "startrack.annotations/1"
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+# Declared image sizes are bounded before any file is read: a small PNG can declare 20000x20000 and cost
+# gigabytes once decoded. 8192 a side and 40 megapixels hold any automotive camera (nuScenes: 1600x900).
+MAX_IMAGE_SIDE = 8192
+MAX_IMAGE_PIXELS = 40_000_000
+MAX_PATH_BYTES = 4095  # PATH_MAX less its NUL; each name at most 255 bytes (NAME_MAX)
+# The stored pixel grid is what the intrinsics describe, and what the header declares: an EXIF rotation
+# would make the decoded size differ from both.
+_IMREAD_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 
 
 @dataclass(frozen=True)
@@ -59,13 +74,21 @@ class Scene:
     def image_path(self, frame: Frame, cam: str) -> Path:
         return self.root / frame.images[cam]
 
+    def image_field(self, frame: Frame, cam: str) -> str:
+        """The field naming this image in scene.json: frames[i].images.CAM."""
+        i = next((i for i, fr in enumerate(self.frames) if fr is frame or fr.token == frame.token), None)
+        return f"frames[{i}].images.{key_name(cam)}"
+
 
 def _read_camera(f: Fields, name: str, c) -> Camera:
-    where = f"cameras.{name}"
+    where = f"cameras.{key_name(name)}"
     c = f.mapping(c, where)
     f.no_extra(c, {"width", "height", "intrinsic", "cam_to_ego"}, where)
-    width = f.integer(f.get(c, "width", where), f"{where}.width", minimum=1)
-    height = f.integer(f.get(c, "height", where), f"{where}.height", minimum=1)
+    width = f.integer(f.get(c, "width", where), f"{where}.width", minimum=1, maximum=MAX_IMAGE_SIDE)
+    height = f.integer(f.get(c, "height", where), f"{where}.height", minimum=1, maximum=MAX_IMAGE_SIDE)
+    if width * height > MAX_IMAGE_PIXELS:
+        f.fail(where, f"{width}x{height} is {width * height / 1e6:.1f} megapixels, "
+                      f"at most {MAX_IMAGE_PIXELS / 1e6:g} allowed")
     k = f.array(f.get(c, "intrinsic", where), f"{where}.intrinsic", (3, 3))
     if k[0, 0] <= 0 or k[1, 1] <= 0:
         f.fail(f"{where}.intrinsic", "focal lengths must be positive")
@@ -76,7 +99,7 @@ def _read_camera(f: Fields, name: str, c) -> Camera:
     return Camera(name, width, height, k, f.rigid(f.get(c, "cam_to_ego", where), f"{where}.cam_to_ego"))
 
 
-def _read_frame(f: Fields, i: int, fr, root: Path, cameras: dict) -> Frame:
+def _read_frame(f: Fields, i: int, fr, root: Path, cameras: dict, check_images: bool) -> Frame:
     where = f"frames[{i}]"
     fr = f.mapping(fr, where)
     f.no_extra(fr, {"token", "timestamp_us", "ego_to_world", "images"}, where)
@@ -89,18 +112,63 @@ def _read_frame(f: Fields, i: int, fr, root: Path, cameras: dict) -> Frame:
         f.fail(f"{where}.images", f"cameras differ from scene cameras (missing {missing}, unknown {extra})")
     resolved_root = root.resolve()
     for cam, rel in images.items():
-        field = f"{where}.images.{cam}"
-        f.string(rel, field)
-        if Path(rel).is_absolute():
-            f.fail(field, f"absolute path {rel!r}; image paths are relative to the scene directory")
-        p = (root / rel).resolve()
-        if resolved_root not in p.parents:
-            f.fail(field, f"path {rel!r} leaves the scene directory")
-        if p.suffix.lower() not in IMAGE_SUFFIXES:
-            f.fail(field, f"{rel!r} is not a JPEG or PNG file name")
-        if not p.is_file():
-            f.fail(field, f"image {rel!r} not found")
+        field = f"{where}.images.{key_name(cam)}"
+        _image_path(f, field, root, resolved_root, rel)
+        if check_images:
+            _check_image_file(root / rel, field, cameras[cam])
     return Frame(token, ts, pose, dict(images))
+
+
+def _image_path(f: Fields, field: str, root: Path, resolved_root: Path, rel) -> Path:
+    """The resolved path of an image named in scene.json: relative, inside the scene directory, a plain file."""
+    f.string(rel, field)
+    if not rel.isprintable():
+        f.fail(field, f"path {rel!r} holds a control character")
+    encoded = os.fsencode(rel)
+    if len(encoded) > MAX_PATH_BYTES or any(len(part) > 255 for part in encoded.split(b"/")):
+        f.fail(field, f"path of {len(encoded)} bytes is too long (a name holds 255 bytes, a path {MAX_PATH_BYTES})")
+    if Path(rel).is_absolute():
+        f.fail(field, f"absolute path {rel!r}; image paths are relative to the scene directory")
+    try:
+        p = (root / rel).resolve()
+    except RuntimeError:  # Python 3.11 raises it for a symlink loop
+        f.fail(field, f"path {rel!r} runs into a symlink loop")
+    except OSError as e:
+        f.fail(field, f"cannot resolve path {rel!r}: {e.strerror}")
+    if resolved_root not in p.parents:
+        f.fail(field, f"path {rel!r} leaves the scene directory")
+    if p.suffix.lower() not in IMAGE_SUFFIXES:
+        f.fail(field, f"{rel!r} is not a JPEG or PNG file name")
+    try:
+        found = p.is_file()
+    except OSError as e:
+        f.fail(field, f"cannot look up image {rel!r}: {e.strerror}")
+    if not found:
+        f.fail(field, f"image {rel!r} not found")
+    return p
+
+
+def _check_image_file(path: Path, field: str, camera: Camera) -> None:
+    """Read only the image's header: the format by its magic bytes and the size, against the declared one."""
+    with open_regular_file(path, field) as fh:
+        def read(offset: int, n: int) -> bytes:
+            fh.seek(offset)
+            return fh.read(n)
+        try:
+            _check_header(path, field, read, camera)
+        except OSError as e:
+            raise InputError(path, field, f"cannot read image: {e.strerror}") from None
+
+
+def _check_header(path: Path, field: str, read, camera: Camera) -> str:
+    """-> "JPEG" or "PNG"; refuses another format, a corrupt header, or a size other than the declared one."""
+    try:
+        kind, width, height = image_header(read)
+    except ImageHeaderError as e:
+        raise InputError(path, field, str(e)) from None
+    if (width, height) != (camera.width, camera.height):
+        raise InputError(path, field, f"image is {width}x{height}, scene.json declares {camera.width}x{camera.height}")
+    return kind
 
 
 def _read_box(f: Fields, where: str, b) -> Box:
@@ -125,7 +193,7 @@ def _read_box(f: Fields, where: str, b) -> Box:
 
 def _read_annotations(path: Path, tokens: list) -> dict:
     f = Fields(path)
-    data = f.mapping(load_json(path), "")
+    data = f.mapping(load_json(path), ROOT_FIELD)
     f.no_extra(data, {"format", "frames"}, "")
     fmt = f.get(data, "format", "")
     if fmt != ANNOTATIONS_FORMAT:
@@ -134,24 +202,25 @@ def _read_annotations(path: Path, tokens: list) -> dict:
     known = set(tokens)
     for token in frames:
         if token not in known:
-            f.fail(f"frames.{token}", "names a frame that is not in scene.json")
+            f.fail(f"frames.{key_name(token)}", "names a frame that is not in scene.json")
     out = {}
     for token in tokens:
         boxes = frames.get(token, [])
         if not isinstance(boxes, list):
-            f.fail(f"frames.{token}", "expected a list of boxes")
-        out[token] = [_read_box(f, f"frames.{token}[{j}]", b) for j, b in enumerate(boxes)]
+            f.fail(f"frames.{key_name(token)}", "expected a list of boxes")
+        out[token] = [_read_box(f, f"frames.{key_name(token)}[{j}]", b) for j, b in enumerate(boxes)]
     return out
 
 
 def read_scene(path: str | Path, check_images: bool = True) -> Scene:
-    """Read and validate a scene directory; with check_images every image is decoded and its size checked."""
+    """Read and validate a scene directory; with check_images every image's header is read: really JPEG or PNG,
+    of the declared size. Images are decoded only by load_image, once per use."""
     root = Path(path)
     if not root.is_dir():
         raise InputError(root, "directory", "not a scene directory")
     file = root / "scene.json"
     f = Fields(file)
-    data = f.mapping(load_json(file), "")
+    data = f.mapping(load_json(file), ROOT_FIELD)
     f.no_extra(data, {"format", "name", "cameras", "frames"}, "")
     fmt = f.get(data, "format", "")
     if fmt != SCENE_FORMAT:
@@ -164,7 +233,7 @@ def read_scene(path: str | Path, check_images: bool = True) -> Scene:
     frames_raw = f.get(data, "frames", "")
     if not isinstance(frames_raw, list) or not frames_raw:
         f.fail("frames", "expected a non-empty list")
-    frames = [_read_frame(f, i, fr, root, cameras) for i, fr in enumerate(frames_raw)]
+    frames = [_read_frame(f, i, fr, root, cameras, check_images) for i, fr in enumerate(frames_raw)]
     seen = set()
     for i, fr in enumerate(frames):
         if fr.token in seen:
@@ -173,30 +242,116 @@ def read_scene(path: str | Path, check_images: bool = True) -> Scene:
         if i and fr.timestamp_us <= frames[i - 1].timestamp_us:
             f.fail(f"frames[{i}].timestamp_us", "timestamps must increase strictly")
     ann_path = root / "annotations.json"
-    annotations = _read_annotations(ann_path, [fr.token for fr in frames]) if ann_path.exists() else None
-    scene = Scene(root, name, cameras, frames, annotations)
-    if check_images:
-        for fr in frames:
-            for cam in cameras:
-                load_image(scene, fr, cam)
-    return scene
+    present = ann_path.exists() or ann_path.is_symlink()  # a dangling link is reported, not taken for absence
+    annotations = _read_annotations(ann_path, [fr.token for fr in frames]) if present else None
+    return Scene(root, name, cameras, frames, annotations)
 
 
 def load_image(scene: Scene, frame: Frame, cam: str) -> np.ndarray:
-    """Decode one camera image as uint8 [H, W, 3] BGR, checking that it decodes and has the declared size."""
+    """Decode one camera image as uint8 [H, W, 3] BGR. Its header is checked first (JPEG or PNG, the declared
+    size), so nothing larger than the declared size is ever decoded; corrupt data is refused in one line."""
     path = scene.image_path(frame, cam)
-    field = f"frames[{frame.token}].images.{cam}"
-    try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except OSError as e:
-        raise InputError(path, field, f"cannot read image: {e.strerror}") from None
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if img is None:
-        raise InputError(path, field, "image does not decode (corrupt or not a JPEG/PNG)")
+    field = scene.image_field(frame, cam)
     c = scene.cameras[cam]
-    if img.shape[:2] != (c.height, c.width):
-        raise InputError(path, field, f"image is {img.shape[1]}x{img.shape[0]}, scene.json declares {c.width}x{c.height}")
+    data = read_regular_file(path, field)
+    kind = _check_header(path, field, lambda offset, n: data[offset:offset + n], c)
+    # libpng and libjpeg print their own complaints on stderr; they belong in our one line instead.
+    with captured_stderr() as messages:
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _IMREAD_FLAGS)
+    lines = [printable(line.strip())[:200] for line in messages.text().splitlines() if line.strip()]
+    # libpng's and libjpeg's own words rather than OpenCV's "[ WARN:0@...]" around them
+    complaint = next((line for line in lines if not line.startswith("[")), lines[0] if lines else "")
+    if img is None:
+        raise InputError(path, field, f"image data does not decode ({complaint or 'corrupt ' + kind})")
+    if kind == "JPEG" and ("Corrupt JPEG data" in complaint or "Premature end" in complaint):
+        # libjpeg decodes on past damaged data, filling in grey, and only warns.
+        raise InputError(path, field, f"image data is corrupt ({complaint})")
+    if img.shape[:2] != (c.height, c.width):  # the header said otherwise: a decoder disagreeing with it
+        raise InputError(path, field, f"image decodes to {img.shape[1]}x{img.shape[0]}, its header and "
+                                      f"scene.json say {c.width}x{c.height}")
     return img
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+JPEG_SIGNATURE = b"\xff\xd8\xff"
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}  # frame headers
+
+
+class ImageHeaderError(ValueError):
+    """An image whose header is not that of a JPEG or PNG, or is corrupt."""
+
+
+def image_header(read) -> tuple[str, int, int]:
+    """("JPEG" | "PNG", width, height) from the header alone, whatever the file name says; read(offset, n)
+    returns up to n bytes. The JPEG walk accepts only well-formed segments (no bytes between them), so its
+    first frame header is also the one libjpeg decodes."""
+    head = read(0, 33)
+    if head.startswith(PNG_SIGNATURE):
+        if len(head) < 33:
+            raise ImageHeaderError("PNG file cut short in its header")
+        length, chunk, width, height = struct.unpack(">I4sII", head[8:24])
+        if length != 13 or chunk != b"IHDR" or zlib.crc32(head[12:29]) != struct.unpack(">I", head[29:33])[0]:
+            raise ImageHeaderError("corrupt PNG header (no valid IHDR chunk first)")
+        if not (0 < width < 2 ** 31 and 0 < height < 2 ** 31):
+            raise ImageHeaderError(f"corrupt PNG header (size {width}x{height})")
+        return "PNG", width, height
+    if head.startswith(JPEG_SIGNATURE):
+        pos = 2
+        while True:
+            marker = read(pos, 4)
+            if len(marker) < 4:
+                raise ImageHeaderError("JPEG file cut short before its frame header")
+            if marker[0] != 0xFF:
+                raise ImageHeaderError(f"corrupt JPEG header (no marker at byte {pos})")
+            if marker[1] == 0xFF:  # a fill byte before the marker
+                pos += 1
+                continue
+            if marker[1] in (0x00, 0x01, 0xD8, 0xD9, 0xDA) or 0xD0 <= marker[1] <= 0xD7:
+                raise ImageHeaderError(f"corrupt JPEG header (marker {marker[1]:#04x} before the frame header)")
+            (length,) = struct.unpack(">H", marker[2:])
+            if length < 2:
+                raise ImageHeaderError(f"corrupt JPEG header (segment length {length} at byte {pos})")
+            if marker[1] in _JPEG_SOF:
+                sof = read(pos + 4, 5)
+                if len(sof) < 5 or length < 8:
+                    raise ImageHeaderError("JPEG file cut short in its frame header")
+                _, height, width = struct.unpack(">BHH", sof)
+                if width == 0 or height == 0:
+                    raise ImageHeaderError(f"JPEG frame header declares {width}x{height} (a DNL height is "
+                                           "not supported)")
+                return "JPEG", width, height
+            pos += 2 + length
+    raise ImageHeaderError(f"not a JPEG or PNG image (the file starts with {head[:8].hex(' ') or 'nothing'})")
+
+
+class _Captured:
+    def __init__(self):
+        self._text = ""
+
+    def text(self) -> str:
+        return self._text
+
+
+@contextlib.contextmanager
+def captured_stderr():
+    """Capture what C code writes to file descriptor 2 meanwhile (libpng and libjpeg print there directly).
+    Where fd 2 cannot be duplicated (closed), nothing is captured."""
+    captured = _Captured()
+    try:
+        saved = os.dup(2)
+    except OSError:
+        yield captured
+        return
+    sys.stderr.flush()
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield captured
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            captured._text = tmp.read(1 << 16).decode("utf-8", "replace")
 
 
 def _box_json(b: Box) -> dict:

@@ -3,7 +3,6 @@ would reject or silently mis-score (a `num_pts` field, a missing frame, more tha
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Iterable, Mapping
@@ -12,6 +11,7 @@ import numpy as np
 
 from runtime.atomic_io import write_json_atomic
 from runtime.errors import InputError
+from runtime.fields import ROOT_FIELD, is_number, key_name, load_json, number_problem, printable
 from runtime.model_config import TRACKING_CLASSES
 
 BOX_KEYS = ("sample_token", "translation", "size", "rotation", "velocity",
@@ -42,12 +42,7 @@ def write_submission(path: str | Path, results: Mapping[str, Iterable[Mapping]],
 def read_submission(path: str | Path, expected_tokens: Iterable[str] | None = None) -> dict:
     """Load and validate a submission file; raises InputError naming the file and the field."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "<file>", "not found")
-    try:
-        obj = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(path, "<file>", f"not valid JSON ({e})") from None
+    obj = load_json(path, file_field="<file>", json_field="<file>")
     validate_submission(obj, path, expected_tokens)
     return obj
 
@@ -57,85 +52,87 @@ def validate_submission(obj, source: str | Path, expected_tokens: Iterable[str] 
 
     expected_tokens: when given, every one of them must be a key of results and no other key may be."""
     if not isinstance(obj, dict):
-        raise InputError(source, "<root>", "expected a JSON object with 'meta' and 'results'")
+        raise _error(source, ROOT_FIELD, "expected a JSON object with 'meta' and 'results'")
     for key in obj:
         if key not in ("meta", "results"):
-            raise InputError(source, key, "unknown field, expected only 'meta' and 'results'")
+            raise _error(source, key_name(key), "unknown field, expected only 'meta' and 'results'")
     _validate_meta(obj.get("meta"), source)
     results = obj.get("results")
     if not isinstance(results, dict):
-        raise InputError(source, "results", "missing or not an object mapping frame token -> list of boxes")
+        raise _error(source, "results", "missing or not an object mapping frame token -> list of boxes")
     if expected_tokens is not None:
         expected = list(expected_tokens)
         expected_set = set(expected)
         for token in expected:
             if token not in results:
-                raise InputError(source, f"results.{token}", "frame missing: every frame token must be present "
-                                                             "(an empty list where nothing is tracked)")
+                raise _error(source, f"results.{key_name(token)}", "frame missing: every frame token must be present "
+                                                         "(an empty list where nothing is tracked)")
         for token in results:
             if token not in expected_set:
-                raise InputError(source, f"results.{token}", "unknown frame token (not a frame of these scenes)")
+                raise _error(source, f"results.{key_name(token)}", "unknown frame token (not a frame of these scenes)")
     for token, boxes in results.items():
-        where = f"results.{token}"
+        where = f"results.{key_name(token)}"
         if not isinstance(boxes, list):
-            raise InputError(source, where, "expected a list of boxes")
+            raise _error(source, where, "expected a list of boxes")
         if len(boxes) > MAX_BOXES_PER_FRAME:
-            raise InputError(source, where, f"{len(boxes)} boxes, at most {MAX_BOXES_PER_FRAME} a frame allowed")
+            raise _error(source, where, f"{len(boxes)} boxes, at most {MAX_BOXES_PER_FRAME} a frame allowed")
         ids = set()
         for i, box in enumerate(boxes):
             _validate_box(box, token, source, f"{where}[{i}]")
             if box["tracking_id"] in ids:
-                raise InputError(source, f"{where}[{i}].tracking_id",
-                                 f"{box['tracking_id']!r} appears twice in this frame")
+                raise _error(source, f"{where}[{i}].tracking_id",
+                             f"{box['tracking_id']!r:.80} appears twice in this frame")
             ids.add(box["tracking_id"])
 
 
 def _validate_meta(meta, source) -> None:
     if not isinstance(meta, dict):
-        raise InputError(source, "meta", "missing or not an object")
+        raise _error(source, "meta", "missing or not an object")
     for key in META_KEYS:
         if not isinstance(meta.get(key), bool):
-            raise InputError(source, f"meta.{key}", "missing or not a boolean")
+            raise _error(source, f"meta.{key}", "missing or not a boolean")
 
 
 def _validate_box(box, token: str, source, where: str) -> None:
     if not isinstance(box, dict):
-        raise InputError(source, where, "expected an object")
+        raise _error(source, where, "expected an object")
     for key in box:
         if key == "num_pts":
-            raise InputError(source, f"{where}.num_pts", _NUM_PTS_PROBLEM)
+            raise _error(source, f"{where}.num_pts", _NUM_PTS_PROBLEM)
         if key not in BOX_KEYS:
-            raise InputError(source, f"{where}.{key}", f"unknown field, a box has exactly {list(BOX_KEYS)}")
+            raise _error(source, f"{where}.{key_name(key)}", f"unknown field, a box has exactly {list(BOX_KEYS)}")
     for key in BOX_KEYS:
         if key not in box:
-            raise InputError(source, f"{where}.{key}", "missing")
+            raise _error(source, f"{where}.{key}", "missing")
     if box["sample_token"] != token:
-        raise InputError(source, f"{where}.sample_token",
-                         f"{box['sample_token']!r} does not match the frame token {token!r} it is listed under")
+        raise _error(source, f"{where}.sample_token",
+                     f"{box['sample_token']!r:.80} does not match the frame token {token!r:.80} it is listed under")
     for key, n in _VECTOR_LENGTHS.items():
         v = box[key]
-        if not (isinstance(v, list) and len(v) == n and all(_is_number(x) for x in v)):
-            raise InputError(source, f"{where}.{key}", f"expected a list of {n} numbers")
-        if not all(math.isfinite(x) for x in v):
-            raise InputError(source, f"{where}.{key}", f"not finite: {v}")
+        if not (isinstance(v, list) and len(v) == n and all(is_number(x) for x in v)):
+            raise _error(source, f"{where}.{key}", f"expected a list of {n} numbers")
+        problem = next(filter(None, map(number_problem, v)), None)  # finite, and far from float32 overflow
+        if problem:
+            raise _error(source, f"{where}.{key}", f"not finite or out of range: {problem}")
     if not all(x > 0 for x in box["size"]):
-        raise InputError(source, f"{where}.size", f"every extent must be > 0, got {box['size']}")
+        raise _error(source, f"{where}.size", f"every extent must be > 0, got {box['size']}")
     norm = math.sqrt(sum(x * x for x in box["rotation"]))
     if abs(norm - 1.0) > QUATERNION_NORM_TOL:
-        raise InputError(source, f"{where}.rotation",
+        raise _error(source, f"{where}.rotation",
                          f"not a unit quaternion [qw, qx, qy, qz]: norm {norm:.6g}")
     if not isinstance(box["tracking_id"], str) or not box["tracking_id"]:
-        raise InputError(source, f"{where}.tracking_id", "expected a non-empty string")
+        raise _error(source, f"{where}.tracking_id", "expected a non-empty string")
     if box["tracking_name"] not in TRACKING_CLASSES:
-        raise InputError(source, f"{where}.tracking_name",
-                         f"{box['tracking_name']!r} is not one of {list(TRACKING_CLASSES)}")
+        raise _error(source, f"{where}.tracking_name",
+                     f"{box['tracking_name']!r:.40} is not one of {list(TRACKING_CLASSES)}")
     score = box["tracking_score"]
-    if not _is_number(score) or not math.isfinite(score) or not 0.0 <= score <= 1.0:
-        raise InputError(source, f"{where}.tracking_score", f"expected a finite number in [0, 1], got {score!r}")
+    if number_problem(score) or not 0.0 <= score <= 1.0:  # compares an integer of any size exactly
+        raise _error(source, f"{where}.tracking_score", f"expected a finite number in [0, 1], got {score!r:.40}")
 
 
-def _is_number(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
+def _error(source, field: str, problem: str) -> InputError:
+    """The field holds the user's frame tokens and keys: escaped, so that the message stays one line."""
+    return InputError(source, printable(field), problem)
 
 
 def _plain_box(box: Mapping) -> dict:

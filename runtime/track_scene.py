@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import contextlib
-import sys
 
-import click
 
+from runtime.progress import progressbar
 from runtime.graphs import Graphs
 from runtime.preprocess import preprocess_frame
 from runtime.scene import Scene
@@ -18,7 +17,7 @@ def track_scene(graphs: Graphs, scene: Scene, thresholds: TrackerThresholds = Tr
     """-> {frame token: [submission box dict]} for every frame of the scene, in frame order."""
     tracker = Tracker(graphs, thresholds, recorder=recorder)
     results = {}
-    bar = (click.progressbar(scene.frames, label=f"tracking {scene.name}", file=sys.stderr) if progress
+    bar = (progressbar(scene.frames, label=f"tracking {scene.name}") if progress
            else contextlib.nullcontext(scene.frames))
     with bar as frames:
         for frame in frames:

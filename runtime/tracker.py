@@ -9,48 +9,61 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
+import click
 import numpy as np
 from scipy.special import expit
 
 from runtime.errors import InputError
-from runtime.geometry import (boxes_ego_to_world, ego_motion, move_reference_points, object_motion, rigid_to_9d,
-                              yaw_to_quat)
+from runtime.geometry import (atan2, boxes_ego_to_world, ego_motion, move_reference_points, object_motion,
+                              rigid_to_9d, yaw_to_quat)
 from runtime.graphs import DecoderOutput, Graphs, feature_names
 from runtime.model_config import TRACKING_CLASSES
 from runtime.submission import MAX_BOXES_PER_FRAME
 
 # recorder(graph name, inputs by ONNX input name, outputs by ONNX output name), called after every graph call
 Recorder = Callable[[str, dict, dict], None]
+MAX_TRACKS_LIMIT = 100_000  # the largest table a manifest or caller may ask for (the decoder attends over all)
 
 
 @dataclass(frozen=True)
 class TrackerThresholds:
-    """MUTR3D's lifecycle constants; copied into the ONNX manifest."""
+    """MUTR3D's lifecycle constants and the size of the track table; copied into the ONNX manifest."""
 
     birth: float = 0.4  # a fresh query at or above this score becomes a track; a track at or above it resets misses
     keep: float = 0.35  # a track below this counts a miss; tracks at or above it are emitted
     max_misses: int = 5  # a track is removed when it has missed this many frames in a row
+    max_tracks: int = 1000  # at most this many tracks are kept, the highest scores (`keep` 0 removes none)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<thresholds>") -> "TrackerThresholds":
+        """Fields that d leaves out take their defaults (the command line gives some); a manifest must
+        state them all (runtime.manifest checks that)."""
         if not isinstance(d, dict):
             raise InputError(source, "thresholds", "expected a mapping")
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(names))
         if unknown:
             raise InputError(source, f"thresholds.{unknown[0]}", "unknown field")
+
+        def get(name):
+            return d.get(name, getattr(cls, name))
+
         for name in ("birth", "keep"):
-            v = d.get(name, getattr(cls, name))
+            v = get(name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
-                raise InputError(source, f"thresholds.{name}", f"expected a score in [0, 1], got {v!r}")
-        v = d.get("max_misses", cls.max_misses)
+                raise InputError(source, f"thresholds.{name}", f"expected a score in [0, 1], got {v!r:.40}")
+        v = get("max_misses")
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise InputError(source, "thresholds.max_misses", f"expected an integer >= 1, got {v!r}")
-        return cls(birth=float(d.get("birth", cls.birth)), keep=float(d.get("keep", cls.keep)),
-                   max_misses=int(d.get("max_misses", cls.max_misses)))
+            raise InputError(source, "thresholds.max_misses", f"expected an integer >= 1, got {v!r:.40}")
+        v = get("max_tracks")
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_TRACKS_LIMIT:
+            raise InputError(source, "thresholds.max_tracks",
+                             f"expected an integer from 1 to {MAX_TRACKS_LIMIT}, got {v!r:.40}")
+        return cls(birth=float(get("birth")), keep=float(get("keep")), max_misses=int(get("max_misses")),
+                   max_tracks=int(get("max_tracks")))
 
 
 @dataclass(frozen=True)
@@ -84,9 +97,10 @@ class TrackTable:
 def decoded_to_world(box: np.ndarray, ego_to_world: np.ndarray):
     """Box codes [N, 10] in the ego frame -> world (centre [N, 3], size [N, 3] w l h, yaw [N], velocity [N, 2])."""
     box = np.asarray(box, dtype=np.float64)
-    yaw = np.arctan2(box[:, 6], box[:, 7])
+    yaw = atan2(box[:, 6], box[:, 7])  # not np.arctan2: its last bit depends on the heap (runtime.geometry.atan2)
     center, yaw, velocity = boxes_ego_to_world(ego_to_world, box[:, :3], yaw, box[:, 8:10])
-    return center, np.exp(box[:, 3:6]), yaw, velocity
+    # np.exp has two loops as well, but a contiguous input always gets the same one
+    return center, np.exp(np.ascontiguousarray(box[:, 3:6])), yaw, velocity
 
 
 def submission_boxes(tracks: TrackTable, ego_to_world: np.ndarray, sample_token: str) -> list[dict]:
@@ -118,6 +132,7 @@ class Tracker:
         self.next_id = 0
         self.prev_ego_to_world: np.ndarray | None = None
         self.prev_timestamp_us: int | None = None
+        self.capped = False  # the table went over max_tracks at least once (said once on stderr)
 
     def step(self, images: np.ndarray, ego_to_img: np.ndarray, ego_to_world: np.ndarray, timestamp_us: int,
              sample_token: str = "") -> list[dict]:
@@ -161,8 +176,9 @@ class Tracker:
         return out
 
     def update(self, out: DecoderOutput) -> None:
-        """MUTR3D lifecycle: misses below `keep`, reset at `birth`, removal at `max_misses`, births at `birth`.
-        Every surviving track takes the decoder's new query, reference point and box for its row."""
+        """MUTR3D lifecycle: misses below `keep`, reset at `birth`, removal at `max_misses`, births at `birth`,
+        then at most `max_tracks` tracks stay, the highest scores. Every surviving track takes the decoder's new
+        query, reference point and box for its row."""
         th, q = self.thresholds, self.num_queries
         logits = np.asarray(out.logits)
         score = expit(logits.max(axis=1)).astype(np.float32)  # [N], sigmoid is monotonic
@@ -177,9 +193,24 @@ class Tracker:
         carried = carried.select(carried.misses < th.max_misses)
 
         born = np.flatnonzero(score[:q] >= th.birth)
+        kept_tracks, kept_births = self._cap(carried.score, score[born])
+        carried, born = carried.select(kept_tracks), born[kept_births]
         ids = np.arange(self.next_id, self.next_id + len(born), dtype=np.int64)
         self.next_id += len(born)
         self.tracks = carried.concat(rows(born, ids, np.zeros(len(born), np.int64)))
+
+    def _cap(self, track_score: np.ndarray, birth_score: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boolean masks over the carried tracks and the births that keep the max_tracks highest scores; among
+        equal scores an older track stays, and a birth that does not make it takes no id."""
+        cap, total = self.thresholds.max_tracks, len(track_score) + len(birth_score)
+        kept = np.ones(total, bool)
+        if total > cap:
+            if not self.capped:
+                self.capped = True
+                click.echo(f"warning: more than {cap} tracks (thresholds.max_tracks); the lowest-scoring ones "
+                           "are dropped", err=True)
+            kept[np.argsort(-np.concatenate([track_score, birth_score]), kind="stable")[cap:]] = False
+        return kept[:len(track_score)], kept[len(track_score):]
 
     def emit(self, ego_to_world: np.ndarray, sample_token: str = "") -> list[dict]:
         """Tracks scoring at least `keep`, highest first, at most 500, as world-frame submission boxes."""

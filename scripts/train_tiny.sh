@@ -1,35 +1,60 @@
 #!/usr/bin/env bash
-# The long run behind the shipped tiny checkpoint: synthetic data, the paper's three training stages, export,
-# and a score on held-out scenes. Not run by the tests; hours on a CPU (see STEP TIME below).
+# The run behind the shipped tiny model (artifacts/tiny.pt, artifacts/tiny/): synthetic data, the paper's training
+# stages, the tracker thresholds chosen on a validation split, the ablation, export, and held-out scores.
+# Not run by the tests. Resumable: run it again and each finished step is skipped, a started stage resumes.
 #
-#   stage 1  MUTR3D baseline: everything but the LMM and the track embedding (both kept at their exact identity
-#            start, so this is a tracker "without LMM").
-#   stage 2  LMM pretraining (paper Sec. IV-A): track the training scenes with the stage-1 model, store
-#            (query at t, object and ego transforms, the same track's query at t+1) and fit only the LMM by MSE.
-#   stage 3  STAR-Track: everything but backbone + FPN (the paper keeps them fixed), LMM and embedding learning.
+#   data     120 training scenes (seeds 11 and 12) at the default 800x450, which the model sees resized to
+#            352x192 exactly as at inference; 4 validation scenes (seed 3000) for the threshold choice and the
+#            learning curves; 8 held-out scenes (seed 2000) scored once at the end. The demo's seed is 1000.
+#   stage 1  detection on single frames (--clip-len 1: DETR3D needs no clips, each step costs a third), from
+#            scratch, with the dense auxiliary loss when AUX_WEIGHT > 0 (training only; not in any graph).
+#   choose   birth/keep: the pair with the best AMOTA on the validation split (never the held-out one).
+#   stage 2  LMM pretraining (paper Sec. IV-A) on the tracks of the stage-1 model without LMM.
+#   stage 3  STAR-Track: 3-frame clips with the backbone + FPN fixed (paper), LMM and track embedding learning.
+#   ablate   the same stage 3 without the LMM (kept at its exact identity) and without the track embedding
+#            (kept at its exact identity), over SEEDS, scored on the held-out split.
 #
-# Every stage is restartable: run the script again and a stage whose checkpoint exists resumes (--resume) or,
-# when finished, is skipped. Multi-GPU: replace `startrack train` by
-#   torchrun --nproc_per_node G -m runtime train ...   (one clip per GPU and step; NCCL; same checkpoint).
-#
-# STEP TIME (tiny preset, one 3-frame clip a step, 1 CPU thread of an AMD EPYC with AVX-512 BF16):
-#   0.85 s with bf16 autocast (the default), 1.39 s in fp32 (--no-bf16). 20 scenes x 38 clips = 760 clips,
-#   so STAGE1_STEPS=20000 is ~26 epochs (the paper trains 24) and ~5 h.
+# Times on 2 cores (Xeon with AMX, bf16): see artifacts/README.md.
 set -euo pipefail
 
 WORK=${WORK:-runs/tiny}
-SCENES=${SCENES:-20}               # training scenes
-VAL_SCENES=${VAL_SCENES:-2}        # held-out scenes (another seed)
-FRAMES=${FRAMES:-40}               # 0.5 s apart, 20 s like a nuScenes scene
-STAGE1_STEPS=${STAGE1_STEPS:-20000}
-LMM_STEPS=${LMM_STEPS:-2000}
-STAGE3_STEPS=${STAGE3_STEPS:-5000}
+SCENES_PER_SEED=${SCENES_PER_SEED:-60}  # training scenes from each of the seeds 11 and 12
+VAL_SCENES=${VAL_SCENES:-4}
+HELDOUT_SCENES=${HELDOUT_SCENES:-8}
+FRAMES=${FRAMES:-40}  # 0.5 s apart: 20 s, like a nuScenes scene
+LMM_SCENES=${LMM_SCENES:-20}
+STAGE1_STEPS=${STAGE1_STEPS:-8000}
+STAGE1_LR=${STAGE1_LR:-3e-4}
+AUX_WEIGHT=${AUX_WEIGHT:-0}
+LMM_STEPS=${LMM_STEPS:-1500}
+STAGE3_STEPS=${STAGE3_STEPS:-1200}
+STAGE3_LR=${STAGE3_LR:-1e-4}
+SEEDS=${SEEDS:-"0 1"}
+GRID=${GRID:-"0.4/0.35 0.3/0.25 0.25/0.2 0.2/0.15"}
 THREADS=${THREADS:-$(nproc)}
 STARTRACK=${STARTRACK:-startrack}
+PYTHON=${PYTHON:-python3}
+HERE=$(cd "$(dirname "$0")" && pwd)
 
 mkdir -p "$WORK"
-[ -d "$WORK/train" ] || $STARTRACK synth --out "$WORK/train" --scenes "$SCENES" --frames "$FRAMES" --seed 1
-[ -d "$WORK/val" ] || $STARTRACK synth --out "$WORK/val" --scenes "$VAL_SCENES" --frames "$FRAMES" --seed 2
+synth() {  # synth DIR SEED N
+  [ -d "$WORK/$1" ] || { $STARTRACK synth --out "$WORK/$1.partial" --scenes "$3" --frames "$FRAMES" --seed "$2" \
+    --force && mv "$WORK/$1.partial" "$WORK/$1"; }
+}
+synth train11 11 "$SCENES_PER_SEED"
+synth train12 12 "$SCENES_PER_SEED"
+synth val 3000 "$VAL_SCENES"
+synth heldout 2000 "$HELDOUT_SCENES"
+if [ ! -d "$WORK/train" ]; then  # one folder of scene directories (links), as --data expects
+  mkdir -p "$WORK/train.partial"
+  for d in "$WORK"/train11/*/ "$WORK"/train12/*/; do ln -s "$(cd "$d" && pwd)" "$WORK/train.partial/$(basename "$d")"; done
+  mv "$WORK/train.partial" "$WORK/train"
+fi
+if [ ! -d "$WORK/lmm_data" ]; then  # LMM pretraining tracks 20 of the training scenes
+  mkdir -p "$WORK/lmm_data.partial"
+  for d in $(ls -d "$WORK"/train/*/ | head -n "$LMM_SCENES"); do ln -s "$(cd "$d" && pwd -P)" "$WORK/lmm_data.partial/$(basename "$d")"; done
+  mv "$WORK/lmm_data.partial" "$WORK/lmm_data"
+fi
 
 # train_stage OUT STEPS ARGS...: start the stage, or resume it when OUT exists (a finished stage returns at once).
 train_stage() {
@@ -42,16 +67,41 @@ train_stage() {
   fi
 }
 
-train_stage "$WORK/stage1_baseline.pt" "$STAGE1_STEPS" --config tiny --lr 2e-4 --freeze lmm --freeze track_embedding
-[ -f "$WORK/stage2_lmm.pt" ] || $STARTRACK train --pretrain-lmm --init "$WORK/stage1_baseline.pt" \
-  --data "$WORK/train" --out "$WORK/stage2_lmm.pt" --steps "$LMM_STEPS" --lr 1e-3 --threads "$THREADS"
-train_stage "$WORK/stage3_startrack.pt" "$STAGE3_STEPS" --init "$WORK/stage2_lmm.pt" --lr 2e-4 --freeze backbone
+train_stage "$WORK/stage1.pt" "$STAGE1_STEPS" --config tiny --clip-len 1 --lr "$STAGE1_LR" \
+  --aux-weight "$AUX_WEIGHT" --snapshot-every 2000 --save-every 250
 
-$STARTRACK export --ckpt "$WORK/stage3_startrack.pt" --out "$WORK/artifacts"
-results=()
-for scene in "$WORK"/val/*/; do
-  name=$(basename "$scene")
-  $STARTRACK infer --onnx "$WORK/artifacts" --scene "$scene" --out "$WORK/tracks-$name.json"
-  results+=(--results "$WORK/tracks-$name.json")
+# Thresholds: the grid on the validation split, best AMOTA wins (ties: the higher birth).
+grid_args=()
+for pair in $GRID; do grid_args+=(--thresholds "$pair"); done
+[ -f "$WORK/val_grid.json" ] || $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/val" --out "$WORK/val_grid.json" \
+  --threads "$THREADS" "${grid_args[@]}" "$WORK/stage1.pt"
+read -r BIRTH KEEP < <($PYTHON - "$WORK/val_grid.json" <<'EOF'
+import json, sys
+rows = [r for r in json.load(open(sys.argv[1])) if r["amota"] is not None]
+best = max(rows, key=lambda r: (r["amota"], r["birth"])) if rows else {"birth": 0.4, "keep": 0.35}
+print(best["birth"], best["keep"])
+EOF
+)
+echo "thresholds chosen on the validation split: birth $BIRTH keep $KEEP"
+
+[ -f "$WORK/stage2_lmm.pt" ] || $STARTRACK train --pretrain-lmm --init "$WORK/stage1.pt" --data "$WORK/lmm_data" \
+  --out "$WORK/stage2_lmm.pt" --steps "$LMM_STEPS" --lr 1e-3 --threads "$THREADS" --birth "$BIRTH" --keep "$KEEP"
+
+for seed in $SEEDS; do
+  train_stage "$WORK/startrack_s$seed.pt" "$STAGE3_STEPS" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" \
+    --seed "$seed" --freeze backbone
+  train_stage "$WORK/no_lmm_s$seed.pt" "$STAGE3_STEPS" --init "$WORK/stage1.pt" --lr "$STAGE3_LR" \
+    --seed "$seed" --freeze backbone --freeze lmm
+  train_stage "$WORK/no_embedding_s$seed.pt" "$STAGE3_STEPS" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" \
+    --seed "$seed" --freeze backbone --freeze track_embedding
 done
-$STARTRACK eval "${results[@]}" --scenes "$WORK/val" --out "$WORK/val-metrics.json"
+
+# The held-out split, once, at the chosen thresholds and at MUTR3D's.
+for ckpt in "$WORK"/startrack_s*.pt "$WORK"/no_lmm_s*.pt "$WORK"/no_embedding_s*.pt; do
+  $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/heldout" --out "$WORK/heldout.json" --threads "$THREADS" \
+    --thresholds "$BIRTH/$KEEP" --thresholds 0.4/0.35 "$ckpt"
+done
+
+first_seed=${SEEDS%% *}
+$STARTRACK export --ckpt "$WORK/startrack_s$first_seed.pt" --out "$WORK/artifacts" --birth "$BIRTH" --keep "$KEEP" --force
+echo "done: $WORK/startrack_s$first_seed.pt exported to $WORK/artifacts; scores in $WORK/heldout.json"

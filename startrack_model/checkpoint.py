@@ -4,6 +4,8 @@ and validated field by field, so a crafted file is refused before any of it is t
 from __future__ import annotations
 
 import io
+import math
+import zipfile
 from pathlib import Path
 
 import torch
@@ -18,6 +20,11 @@ from startrack_model.model import StarTrack
 CHECKPOINT_FORMAT = "startrack.checkpoint/1"
 _KEYS = {"format", "config", "model", "meta"}
 _OPTIONAL_KEYS = {"train"}  # optimiser/scheduler state for --resume, left to the trainer
+MAX_PICKLE_BYTES = 64 << 20  # the archive's data.pkl: names, config, meta and tensor records, never the weights
+# Training state beyond the weights: AdamW's two moments per parameter (2x), the auxiliary head and its moments,
+# per-parameter step counters and RNG states: 3x the weights plus this slack bounds every file train writes.
+TRAIN_SLACK_BYTES = 64 << 20
+MAX_META_DEPTH = 16
 
 
 def save_checkpoint(path: str | Path, model: StarTrack, cfg: ModelConfig, meta: dict | None = None,
@@ -37,13 +44,68 @@ def save_checkpoint(path: str | Path, model: StarTrack, cfg: ModelConfig, meta: 
     write_bytes_atomic(path, buf.getvalue())
 
 
+def _check_archive(path: Path) -> None:
+    """torch.save writes a zip whose members are stored, not compressed: refuse anything else before torch reads
+    a byte of it, so no member can inflate beyond the file's own size (a zip bomb), and a raw pickle never
+    reaches torch's legacy loader."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            members = zf.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        raise InputError(path, "file", f"not a weights-only checkpoint (not a torch zip archive: {type(e).__name__})") \
+            from None
+    for m in members:
+        if m.compress_type != zipfile.ZIP_STORED:
+            raise InputError(path, m.filename,
+                             "compressed member (torch.save stores members uncompressed; refusing what could "
+                             "inflate beyond the file size)")
+        if m.filename.endswith(".pkl") and m.file_size > MAX_PICKLE_BYTES:
+            raise InputError(path, m.filename, f"{m.file_size} bytes of pickle, at most {MAX_PICKLE_BYTES}")
+    declared = sum(m.file_size for m in members)
+    if declared > path.stat().st_size:
+        raise InputError(path, "file", f"members declare {declared} bytes, more than the file's {path.stat().st_size}")
+
+
+def _tensor_bytes(obj, depth: int = 0) -> int:
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if depth > 32:
+        return 0
+    if isinstance(obj, dict):
+        return sum(_tensor_bytes(v, depth + 1) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(_tensor_bytes(v, depth + 1) for v in obj)
+    return 0
+
+
+def _check_meta(path: Path, value, field: str = "meta", depth: int = 0) -> None:
+    """meta holds JSON-like values only: str keys, str, bool, int, finite float, None, lists and mappings."""
+    if depth > MAX_META_DEPTH:
+        raise InputError(path, field, f"nested deeper than {MAX_META_DEPTH}")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise InputError(path, field, f"key {k!r} is not a string")
+            _check_meta(path, v, f"{field}.{k}", depth + 1)
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _check_meta(path, v, f"{field}[{i}]", depth + 1)
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            raise InputError(path, field, "not a finite number")
+    elif not (value is None or isinstance(value, (str, bool, int))):
+        raise InputError(path, field, f"expected a plain JSON-like value, got {type(value).__name__}")
+
+
 def read_checkpoint(path: str | Path) -> dict:
-    """The validated checkpoint dict with "config" as a ModelConfig; raises InputError naming file and field."""
+    """The validated checkpoint dict with "config" as a ModelConfig; raises InputError naming file and field.
+    Tensors are memory-mapped, so their bytes are only read once their shapes match what the config builds."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file", "not found (expected a startrack checkpoint)")
+    _check_archive(path)
     try:
-        obj = torch.load(path, weights_only=True, map_location="cpu")
+        obj = torch.load(path, weights_only=True, map_location="cpu", mmap=True)
     except Exception as e:  # noqa: BLE001 - any failure here means the bytes are not a checkpoint we trust
         raise InputError(path, "file", f"not a weights-only checkpoint ({type(e).__name__})") from None
     if not isinstance(obj, dict):
@@ -58,6 +120,7 @@ def read_checkpoint(path: str | Path) -> dict:
         raise InputError(path, unknown[0], "unknown field")
     if not isinstance(obj["meta"], dict):
         raise InputError(path, "meta", "expected a mapping")
+    _check_meta(path, obj["meta"])
     try:
         cfg = ModelConfig.from_dict(obj["config"], source=str(path))
     except (TypeError, ValueError) as e:
@@ -66,6 +129,12 @@ def read_checkpoint(path: str | Path) -> dict:
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
                                               for k, v in state.items()):
         raise InputError(path, "model", "expected a mapping of parameter names to tensors")
+    # The weights themselves are checked key by key against the config in _check_state.
+    with torch.device("meta"):
+        weights = _tensor_bytes(build_model(cfg, source=str(path)).state_dict())
+    if "train" in obj and _tensor_bytes(obj["train"]) > 3 * weights + TRAIN_SLACK_BYTES:
+        raise InputError(path, "train", f"holds {_tensor_bytes(obj['train'])} bytes of tensors, more than training "
+                                        f"state for {weights} bytes of weights can need")
     return dict(obj, config=cfg)
 
 

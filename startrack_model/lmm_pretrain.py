@@ -4,14 +4,13 @@ transforms, the same track's latent query at t+1), and fit the LMM alone to map 
 from __future__ import annotations
 
 import contextlib
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import click
 import numpy as np
 import torch
 
+from runtime.progress import progressbar
 from runtime.errors import InputError
 from runtime.geometry import ego_motion, object_motion, rigid_to_9d
 from runtime.preprocess import preprocess_frame
@@ -51,8 +50,8 @@ def collect_pairs(model: StarTrack, scenes: list[Scene], thresholds: TrackerThre
     graphs = GraphsWithoutLmm(model)
     c = model.config.embed_dims
     parts: dict[str, list[np.ndarray]] = {"query": [], "object_transform": [], "ego_transform": [], "target": []}
-    bar = (click.progressbar(length=sum(len(s.frames) for s in scenes), label="collecting LMM pairs",
-                             file=sys.stderr) if progress else contextlib.nullcontext(None))
+    bar = (progressbar(length=sum(len(s.frames) for s in scenes), label="collecting LMM pairs") if progress
+           else contextlib.nullcontext(None))
     with bar as shown:
         for scene in scenes:
             tracker = Tracker(graphs, thresholds)
@@ -106,7 +105,7 @@ def fit_lmm(model: StarTrack, pairs: LmmPairs, *, steps: int, lr: float = 1e-3, 
     rng = np.random.default_rng(seed)
     tensors = [torch.from_numpy(a) for a in (pairs.query, pairs.object_transform, pairs.ego_transform, pairs.target)]
     model.lmm.train()
-    bar = (click.progressbar(length=steps, label="fitting the LMM", file=sys.stderr) if progress
+    bar = (progressbar(length=steps, label="fitting the LMM") if progress
            else contextlib.nullcontext(None))
     with bar as shown:
         for _ in range(steps):

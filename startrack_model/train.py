@@ -7,16 +7,15 @@ import contextlib
 import dataclasses
 import math
 import os
-import sys
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-import click
 import numpy as np
 import torch
 from torch import nn
 
+from runtime.progress import progressbar
 from runtime.errors import InputError
 from runtime.geometry import ego_motion, move_reference_points, object_motion, rigid_to_9d
 from runtime.model_config import ModelConfig
@@ -350,7 +349,7 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
 def _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress):
     model = clip_loss.model
     losses: list[float] = []
-    bar = (click.progressbar(length=options.steps - start, label="train", file=sys.stderr, item_show_func=lambda s: s)
+    bar = (progressbar(length=options.steps - start, label="train", item_show_func=lambda s: s)
            if progress and dist.main else contextlib.nullcontext(None))
     with bar as shown:
         for step in range(start, options.steps):

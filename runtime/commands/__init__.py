@@ -1,4 +1,5 @@
-"""One click command a file; `user_errors` turns bad input into one line on stderr and exit code 2."""
+"""One click command a file; `user_errors` turns bad input into one line on stderr and exit code 2, `PATH` is
+the type of every path option (progress bars: runtime.progress)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,9 @@ import sys
 
 import click
 
+from runtime.atomic_io import check_path_text
 from runtime.errors import InputError
+
 
 
 def user_errors(fn):
@@ -22,3 +25,33 @@ def user_errors(fn):
             sys.exit(2)
 
     return wrapper
+
+
+class PathText(click.ParamType):
+    """A path option: refused at once (one line, exit 2) when empty, holding a NUL byte or a lone surrogate,
+    or too long for the file system. Whether it exists is for the command to say."""
+
+    name = "path"
+
+    def convert(self, value, param, ctx):
+        try:
+            return check_path_text(value, param.opts[0] if param is not None else "path")
+        except InputError as e:
+            self.fail(e.problem, param, ctx)
+
+
+PATH = PathText()
+
+
+def check_score_options(**options) -> None:
+    """Tracker thresholds given on the command line: --birth and --keep are scores in [0, 1] and --max-misses
+    an integer >= 1 (None: not given). Errors name the option, not the manifest field."""
+    for name, value in options.items():
+        if value is None:
+            continue
+        option = "--" + name.replace("_", "-")
+        if name == "max_misses":
+            if value < 1:
+                raise InputError("<command line>", option, f"expected an integer >= 1, got {value}")
+        elif not 0.0 <= value <= 1.0:
+            raise InputError("<command line>", option, f"expected a score in [0, 1], got {value:g}")

@@ -7,7 +7,9 @@ from pathlib import Path
 
 import click
 
-from runtime.commands import user_errors
+from runtime.atomic_io import check_output
+from runtime.commands import PATH, user_errors
+from runtime.progress import progressbar
 from runtime.errors import InputError
 from runtime.evaluate import evaluate, format_metrics_table
 from runtime.ort_graphs import OrtGraphs
@@ -22,9 +24,9 @@ HELD_OUT_SEED = 1000  # training scenes use small seeds (scripts/train_tiny.sh: 
 
 
 @click.command("demo")
-@click.option("--out", default="demo", show_default=True, type=click.Path(file_okay=False),
+@click.option("--out", default="demo", show_default=True, type=PATH,
               help="Folder for the scene, tracks.json, metrics.json and video.mp4.")
-@click.option("--onnx", "onnx_dir", default=str(SHIPPED), show_default=True,
+@click.option("--onnx", "onnx_dir", default=str(SHIPPED), show_default=True, type=PATH,
               help="Artifacts directory to run (the shipped tiny model by default).")
 @click.option("--frames", type=click.IntRange(min=2), default=20, show_default=True,
               help="Length of the held-out scene in keyframes (0.5 s apart).")
@@ -38,9 +40,9 @@ def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool):
     if not (Path(onnx_dir) / "manifest.json").is_file():
         raise InputError(onnx_dir, "--onnx", "no manifest.json: no model is shipped there yet; train one "
                                              "(scripts/train_tiny.sh) and `startrack export` it, then pass --onnx")
+    out_dir = check_output(out, "--out", kind="folder", inputs=[("--onnx", onnx_dir)])
     graphs = OrtGraphs(onnx_dir)
-    out_dir = Path(out)
-    with click.progressbar(length=frames, label="synthesizing a held-out scene", file=click.get_text_stream("stderr")) as bar:
+    with progressbar(length=frames, label="synthesizing a held-out scene") as bar:
         scene_dir = write_scene(out_dir / "scenes", seed, 0, frames, 800, 450, on_frame=lambda: bar.update(1))
     scene = read_scene(scene_dir)
     results = track_scene(graphs, scene, graphs.thresholds)
@@ -51,8 +53,7 @@ def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool):
     if boxes:
         click.echo(format_metrics_table(evaluate(out_dir / "tracks.json", [scene_dir], out_dir / "metrics.json")))
     if video:
-        with click.progressbar(length=len(scene.frames), label="rendering",
-                               file=click.get_text_stream("stderr")) as bar:
+        with progressbar(length=len(scene.frames), label="rendering") as bar:
             render_video(scene, results, out_dir / "video.mp4", on_frame=lambda: bar.update(1))
     written = ["tracks.json"] + (["metrics.json"] if boxes else []) + (["video.mp4"] if video else [])
     click.echo(f"wrote {', '.join(str(out_dir / name) for name in written)} (scene: {scene_dir})")

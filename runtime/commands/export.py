@@ -2,43 +2,69 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import warnings
 
 import click
 
-from runtime.commands import user_errors
+from runtime.atomic_io import check_output, replacing_allowed
+from runtime.commands import PATH, check_score_options, user_errors
+from runtime.progress import progressbar
+from runtime.manifest import MANIFEST_FILE, MANIFEST_FORMAT
 
 DEFAULT_OPSET = 18  # export.onnx_export.DEFAULT_OPSET, repeated so `--help` needs no torch
 
 
 @click.command("export")
-@click.option("--ckpt", required=True, help="Checkpoint (.pt) written by `startrack init` or `startrack train`.")
-@click.option("--out", required=True, help="Artifacts directory to write; replaced whole, so it must be new, "
-                                           "empty, or an earlier export.")
+@click.option("--ckpt", required=True, type=PATH,
+              help="Checkpoint (.pt) written by `startrack init` or `startrack train`.")
+@click.option("--out", required=True, type=PATH,
+              help="Artifacts directory to write; replaced whole, so it must be new, empty, or an earlier export "
+                   "holding nothing else (or --force).")
 @click.option("--opset", type=int, default=DEFAULT_OPSET, show_default=True,
               help="ONNX opset, 18 or newer (the dynamo exporter writes an invalid Split at 17).")
+@click.option("--force", is_flag=True, help="Replace whatever directory is at --out, whatever it holds.")
+@click.option("--birth", type=float, default=None,
+              help="Tracker birth score written into the manifest [default: MUTR3D's 0.4].")
+@click.option("--keep", type=float, default=None,
+              help="Tracker keep score written into the manifest [default: MUTR3D's 0.35].")
+@click.option("--max-misses", type=int, default=None,
+              help="Consecutive misses before a track is removed, for the manifest [default: 5].")
 @user_errors
-def export(ckpt: str, out: str, opset: int):
-    """Export the four graphs (backbone, decoder, lmm, track_embedding), check each, write the manifest."""
+def export(ckpt: str, out: str, opset: int, force: bool, birth: float | None, keep: float | None,
+           max_misses: int | None):
+    """Export the four graphs (backbone, decoder, lmm, track_embedding), check each, write the manifest with
+    the tracker thresholds the graphs are meant to run at."""
+    check_score_options(birth=birth, keep=keep, max_misses=max_misses)
+    check_output(out, "--out", kind="dir", inputs=[("--ckpt", ckpt)], own=(MANIFEST_FILE, MANIFEST_FORMAT),
+                 force=force)  # before torch is imported
     from export.artifacts import check_out_dir, export_model
     from export.onnx_export import ExportCheckError, check_opset
     from startrack_model.checkpoint import load_checkpoint
 
+    from runtime.tracker import TrackerThresholds
+
     check_opset(opset)
-    check_out_dir(out)
+    given = {"birth": birth, "keep": keep, "max_misses": max_misses}
+    thresholds = TrackerThresholds(**{k: v for k, v in given.items() if v is not None})
+    if not force:
+        check_out_dir(out)  # an earlier export with files of the user's in it needs --force too
     model, cfg, ckpt_sha = load_checkpoint(ckpt)
     logging.getLogger("torch.onnx").setLevel(logging.ERROR)  # "torchvision is not installed" and the like
     names = ("backbone", "decoder", "lmm", "track_embedding")
-    with click.progressbar(length=len(names), label="exporting", file=sys.stderr,
-                           item_show_func=lambda n: n) as bar, warnings.catch_warnings():
+    forced = replacing_allowed(out) if force else contextlib.nullcontext()
+    with progressbar(length=len(names), label="exporting", item_show_func=lambda n: n) as bar, \
+            warnings.catch_warnings(), forced:
         warnings.simplefilter("ignore")  # the exporter's deprecation chatter, not the user's concern
         try:
-            manifest = export_model(model, cfg, ckpt_sha, out, opset, progress=lambda name: bar.update(1, name))
+            manifest = export_model(model, cfg, ckpt_sha, out, opset, thresholds,
+                                    progress=lambda name: bar.update(1, name))
         except ExportCheckError as e:
             click.echo(f"error: export check failed: {e}", err=True)
             sys.exit(1)
     graphs = manifest["graphs"]
     click.echo(f"wrote {out}: {', '.join(g['file'] for g in graphs.values())}, manifest.json "
-               f"(opset {manifest['opset']}, IR {manifest['ir_version']}, config {manifest['config']['name']})")
+               f"(opset {manifest['opset']}, IR {manifest['ir_version']}, config {manifest['config']['name']}, "
+               f"birth {thresholds.birth}, keep {thresholds.keep})")

@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import click
 
-from runtime.commands import user_errors
+from runtime.atomic_io import check_output
+from runtime.commands import PATH, user_errors
 from runtime.model_config import preset
 
 
 @click.command("init")
 @click.option("--config", "config_name", required=True, help="Model preset: tiny or paper.")
-@click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False), help="Checkpoint to write (.pt).")
+@click.option("--out", "out_path", required=True, type=PATH, help="Checkpoint to write (.pt).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the initial weights.")
 @user_errors
 def init(config_name: str, out_path: str, seed: int):
     """Write a freshly initialised checkpoint for a model preset."""
+    check_output(out_path, "--out")
     cfg = preset(config_name)  # before importing torch, so a typo fails fast
     import torch
 

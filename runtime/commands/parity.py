@@ -9,8 +9,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-from runtime.atomic_io import write_json_atomic
-from runtime.commands import user_errors
+from runtime.atomic_io import check_output, write_json_atomic
+from runtime.commands import PATH, user_errors
+from runtime.progress import progressbar
 from runtime.errors import InputError
 from runtime.graphs import GRAPH_NAMES
 from runtime.ort_graphs import OrtGraphs
@@ -43,17 +44,20 @@ Exit 0 when everything is within tolerance, 1 when not, 2 on bad input."""
 
 
 @click.command("parity", help=_HELP)
-@click.option("--ckpt", required=True, help="Checkpoint (.pt) the artifacts were exported from.")
-@click.option("--onnx", "onnx_dir", required=True, help="Artifacts directory written by `startrack export`.")
-@click.option("--scene", "scene_dir", required=True, help="Scene directory (startrack.scene/1).")
+@click.option("--ckpt", required=True, type=PATH, help="Checkpoint (.pt) the artifacts were exported from.")
+@click.option("--onnx", "onnx_dir", required=True, type=PATH, help="Artifacts directory written by `startrack export`.")
+@click.option("--scene", "scene_dir", required=True, type=PATH, help="Scene directory (startrack.scene/1).")
 @click.option("--atol", type=float, default=None, help="Absolute tolerance for every graph output.")
 @click.option("--rtol", type=float, default=None, help="Tolerance relative to max|eager| for every graph output.")
-@click.option("--report", default=None, help="Write the full report (per graph, frame and output) as JSON here.")
+@click.option("--report", default=None, type=PATH,
+              help="Write the full report (per graph, frame and output) as JSON here.")
 @click.option("--provider", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
               help="onnxruntime execution provider.")
 @user_errors
 def parity(ckpt: str, onnx_dir: str, scene_dir: str, atol: float | None, rtol: float | None, report: str | None,
            provider: str):
+    if report is not None:
+        check_output(report, "--report", inputs=[("--ckpt", ckpt), ("--onnx", onnx_dir), ("--scene", scene_dir)])
     for name, value in (("--atol", atol), ("--rtol", rtol)):
         if value is not None and not value >= 0:
             raise InputError("<command line>", name, f"expected a number >= 0, got {value}")
@@ -74,7 +78,7 @@ def parity(ckpt: str, onnx_dir: str, scene_dir: str, atol: float | None, rtol: f
         raise InputError(Path(onnx_dir) / "manifest.json", "config", f"differs from the config of {ckpt}")
 
     def progress(frames, label):
-        with click.progressbar(frames, label=label, file=sys.stderr) as bar:
+        with progressbar(frames, label=label) as bar:
             yield from bar
 
     result = parity_report(eager, onnx, scene, onnx.thresholds, atol, rtol, progress)

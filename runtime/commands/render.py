@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import re
-import sys
-from pathlib import Path
 
 import click
 
-from runtime.commands import user_errors
+from runtime.atomic_io import check_output
+from runtime.commands import PATH, user_errors
+from runtime.progress import progressbar
 from runtime.errors import InputError
 from runtime.render import render_video
 from runtime.scene import read_scene
@@ -32,9 +32,10 @@ def parse_frame_range(text: str | None, count: int) -> range:
 
 
 @click.command("render")
-@click.option("--scene", "scene_dir", required=True, help="Scene directory (startrack.scene/1).")
-@click.option("--tracks", required=True, help="nuScenes tracking submission JSON holding every frame of the scene.")
-@click.option("--out", required=True, help="Video to write (.mp4, codec mp4v).")
+@click.option("--scene", "scene_dir", required=True, type=PATH, help="Scene directory (startrack.scene/1).")
+@click.option("--tracks", required=True, type=PATH,
+              help="nuScenes tracking submission JSON holding every frame of the scene.")
+@click.option("--out", required=True, type=PATH, help="Video to write (.mp4, codec mp4v).")
 @click.option("--fps", type=float, default=2.0, show_default=True, help="Video frames per second (keyframes are 2 Hz).")
 @click.option("--gt/--no-gt", default=True, show_default=True,
               help="Draw the scene's ground truth (annotations.json, if any) in grey in the bird's-eye view.")
@@ -48,11 +49,9 @@ def render(scene_dir: str, tracks: str, out: str, fps: float, gt: bool, frame_ra
         raise InputError("<command line>", "--fps", f"must be in (0, 120], got {fps:g}")
     if not 320 <= width <= 7680:
         raise InputError("<command line>", "--width", f"must be in [320, 7680], got {width}")
-    out_path = Path(out)
+    out_path = check_output(out, "--out", inputs=[("--scene", scene_dir), ("--tracks", tracks)])
     if out_path.suffix.lower() != ".mp4":
         raise InputError(out, "--out", "expected a file name ending in .mp4")
-    if out_path.is_dir():
-        raise InputError(out, "--out", "is a directory")
     # Every image is decoded up front so a corrupt one is refused before the progress bar starts printing.
     scene = read_scene(scene_dir)
     frames = parse_frame_range(frame_range, len(scene.frames))
@@ -62,7 +61,7 @@ def render(scene_dir: str, tracks: str, out: str, fps: float, gt: bool, frame_ra
             raise InputError(tracks, f"results.{frame.token}",
                              f"frame missing: the file has no entry for frame {frame.token!r} of scene {scene.name!r}")
     try:
-        with click.progressbar(length=len(frames), label="render", file=sys.stderr) as bar:
+        with progressbar(length=len(frames), label="render") as bar:
             layout = render_video(scene, results, out_path, fps=fps, gt=gt, frames=frames, width=width,
                                   on_frame=lambda: bar.update(1))
     except OSError as e:

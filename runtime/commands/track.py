@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from runtime.commands import user_errors
+from runtime.atomic_io import check_output
+from runtime.commands import PATH, check_score_options, user_errors
 from runtime.errors import InputError
 from runtime.scene import read_scene
 from runtime.submission import write_submission
@@ -15,9 +16,10 @@ from runtime.tracker import TrackerThresholds
 
 
 @click.command("track")
-@click.option("--ckpt", required=True, help="Checkpoint (.pt) written by `startrack init` or `startrack train`.")
-@click.option("--scene", "scene_dir", required=True, help="Scene directory (startrack.scene/1).")
-@click.option("--out", required=True, help="Output: nuScenes tracking submission JSON.")
+@click.option("--ckpt", required=True, type=PATH,
+              help="Checkpoint (.pt) written by `startrack init` or `startrack train`.")
+@click.option("--scene", "scene_dir", required=True, type=PATH, help="Scene directory (startrack.scene/1).")
+@click.option("--out", required=True, type=PATH, help="Output: nuScenes tracking submission JSON.")
 @click.option("--birth", type=float, default=TrackerThresholds.birth, show_default=True,
               help="Score at which a fresh query becomes a track.")
 @click.option("--keep", type=float, default=TrackerThresholds.keep, show_default=True,
@@ -27,6 +29,8 @@ from runtime.tracker import TrackerThresholds
 @user_errors
 def track(ckpt: str, scene_dir: str, out: str, birth: float, keep: float, max_misses: int):
     """Track one scene with the eager model and write the boxes in the world frame."""
+    check_output(out, "--out", inputs=[("--ckpt", ckpt), ("--scene", scene_dir)])
+    check_score_options(birth=birth, keep=keep, max_misses=max_misses)
     thresholds = TrackerThresholds.from_dict({"birth": birth, "keep": keep, "max_misses": max_misses},
                                              source="<command line>")
     scene = read_scene(scene_dir)  # validate the cheap input before torch starts

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import click
 
-from runtime.commands import user_errors
+from runtime.atomic_io import check_output
+from runtime.commands import PATH, check_score_options, user_errors
 from runtime.errors import InputError
 from runtime.model_config import preset
 
@@ -13,11 +14,11 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
 
 
 @click.command("train")
-@click.option("--data", required=True, help="A scene directory, or a folder of them (each with annotations.json).")
+@click.option("--data", required=True, type=PATH, help="A scene directory, or a folder of them (each with annotations.json).")
 @click.option("--config", "config_name", default=None,
               help="Model preset (tiny or paper) to train from scratch; default tiny, or that of --init.")
-@click.option("--init", "init_ckpt", default=None, help="Start from this checkpoint's weights, not a fresh model.")
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Checkpoint to write (.pt).")
+@click.option("--init", "init_ckpt", default=None, type=PATH, help="Start from this checkpoint's weights, not a fresh model.")
+@click.option("--out", required=True, type=PATH, help="Checkpoint to write (.pt).")
 @click.option("--resume", is_flag=True, help="Continue the run saved in --out (its options; --steps may grow).")
 @click.option("--steps", default=1000, show_default=True, type=int, help="Total optimiser steps (one clip each).")
 @click.option("--lr", default=None, type=float, help="Peak learning rate [default: 2e-4; 1e-3 with --pretrain-lmm].")
@@ -33,12 +34,16 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
                    "centres on the first FPN level); 0 turns it off. Never part of an exported graph.")
 @click.option("--snapshot-every", default=0, show_default=True, type=int,
               help="Also write a model-only OUT_STEM.stepN.pt every this many steps (learning curves); 0 = never.")
+@click.option("--birth", default=0.4, show_default=True, type=float,
+              help="With --pretrain-lmm: birth score of the tracker that collects the pairs.")
+@click.option("--keep", default=0.35, show_default=True, type=float,
+              help="With --pretrain-lmm: keep score; a pair needs the track at or above it at t and t+1.")
 @click.option("--pretrain-lmm", is_flag=True,
               help="Instead of training: fit only the LMM of --init to its tracker's next-frame queries (paper IV-A).")
 @user_errors
 def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, resume: bool, steps: int,
           lr: float | None, clip_len: int, seed: int, threads: int | None, bf16: bool, freeze: tuple[str, ...],
-          save_every: int, aux_weight: float, snapshot_every: int, pretrain_lmm: bool):
+          save_every: int, aux_weight: float, snapshot_every: int, birth: float, keep: float, pretrain_lmm: bool):
     """Train a STAR-Track checkpoint (MUTR3D clip training), or pretrain its latent motion model."""
     lr = lr if lr is not None else (1e-3 if pretrain_lmm else 2e-4)
     checks = [("--steps", steps >= 1, f"must be >= 1, got {steps}"),
@@ -55,6 +60,9 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
     for field, ok, problem in checks:
         if not ok:
             raise InputError("<command line>", field, problem)
+    check_score_options(birth=birth, keep=keep)
+    # --resume continues its own --out on purpose: the one output allowed to be an input.
+    check_output(out, "--out", inputs=[("--data", data), ("--init", init_ckpt)])
     cfg = preset(config_name) if config_name is not None else None
     from startrack_model.clip_dataset import load_training_scenes
 
@@ -66,7 +74,10 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
     if pretrain_lmm:
         from startrack_model.lmm_pretrain import pretrain_lmm as run_pretrain
 
-        before, after, pairs = run_pretrain(data=data, init=init_ckpt, out=out, steps=steps, lr=lr, seed=seed)
+        from runtime.tracker import TrackerThresholds
+
+        before, after, pairs = run_pretrain(data=data, init=init_ckpt, out=out, steps=steps, lr=lr, seed=seed,
+                                            thresholds=TrackerThresholds(birth=birth, keep=keep))
         click.echo(f"wrote {out}: LMM fitted on {pairs} pairs, MSE {before:.4g} -> {after:.4g}")
         return
     from startrack_model.train import TrainOptions

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.geometry import atan2
 from runtime.model_config import TRACKING_CLASSES
 from runtime.synth.road import Road
 from runtime.synth.shapes import Mesh, Style, actor_mesh
@@ -55,7 +56,7 @@ def _yaw_from_motion(xy: np.ndarray, default: np.ndarray) -> np.ndarray:
     moving = np.hypot(d[:, 0], d[:, 1]) > 0.2 * DT
     if not moving.any():
         return default
-    yaw = np.arctan2(d[:, 1], d[:, 0])
+    yaw = atan2(d[:, 1], d[:, 0])  # runtime.geometry.atan2: the same bits whatever numpy's loop choice
     idx = np.where(moving, np.arange(len(xy)), -1)
     idx = np.maximum.accumulate(idx)
     idx[idx < 0] = np.argmax(moving)

@@ -38,7 +38,7 @@ def spec(name, dtype, shape):
 def test_manifest_describes_every_graph(exported):
     ckpt, artifacts, m = exported
     c, v = TINY.embed_dims, TINY.num_cams
-    assert m["format"] == "startrack.artifacts/1"
+    assert m["format"] == "startrack.artifacts/2"
     assert list(m["graphs"]) == ["backbone", "decoder", "lmm", "track_embedding"]
     feats = [spec("feat0", "float32", [v, c, 12, 22]), spec("feat1", "float32", [v, c, 6, 11]),
              spec("feat2", "float32", [v, c, 3, 6])]
@@ -59,6 +59,7 @@ def test_manifest_describes_every_graph(exported):
         assert g["sha256"] == file_sha256(artifacts / g["file"])
     assert m["config"] == TINY.to_dict()
     assert m["thresholds"] == TrackerThresholds().to_dict()
+    assert m["thresholds"] == {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 1000}
     assert m["opset"] == 18
     assert m["ir_version"] == onnx.load(str(artifacts / "lmm.onnx")).ir_version
     assert m["versions"] == {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": ort.__version__}
@@ -111,7 +112,8 @@ def test_export_refuses_a_directory_it_would_destroy(exported, tmp_path):
     (out / "notes.txt").write_text("keep me")
     r = cli("export", "--ckpt", ckpt, "--out", out)
     assert r.returncode == 2
-    assert r.stderr.startswith(f"error: {out}: --out: holds files an export does not write (notes.txt)")
+    assert r.stderr == (f"error: {out}: --out: exists and is not a directory this command wrote (no manifest.json of "
+                        "format startrack.artifacts); pass --force to replace it\n")
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
 
 
@@ -150,3 +152,14 @@ def test_an_ir_version_onnxruntime_refuses_is_lowered_to_what_it_reads(exported,
     assert lowered == onnx.load(str(path)).ir_version
     assert onnx.helper.find_min_ir_version_for(list(model.opset_import)) <= lowered < 99
     ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+def test_the_export_refuses_external_data_by_the_runtimes_own_check(exported, tmp_path):
+    _, artifacts, _ = exported
+    model = onnx.load(str(artifacts / "lmm.onnx"))
+    path = tmp_path / "lmm.onnx"
+    onnx.save_model(model, str(path), save_as_external_data=True, location="lmm.bin", size_threshold=0)
+    first = model.graph.initializer[0].name  # every initializer is saved outside; the first is named
+    with pytest.raises(ExportCheckError) as e:
+        onnx_export.check_graph("lmm", path, TINY, ())
+    assert str(e.value) == f"lmm.onnx: tensor {first} uses external data; every graph must be one self-contained file"

@@ -26,18 +26,18 @@ OBJECTS = (("car-a", "car", (10.0, 4.0), (3.0, 0.0)), ("car-b", "car", (-12.0, -
            ("ped-b", "pedestrian", (-5.0, 12.0), (0.0, -1.0)), ("truck-a", "truck", (25.0, 10.0), (2.0, 0.0)))
 
 
-def _make_scene(out, name: str, seed: int, objects=OBJECTS, num_pts=None):
+def _make_scene(out, name: str, seed: int, objects=OBJECTS, num_pts=None, cams=CAMS):
     k = np.array([[10.0, 0, 8], [0, 10.0, 4], [0, 0, 1]])
     cameras = {c: Camera(c, 16, 8, k, make_transform(yaw_to_matrix(i * np.pi) @ np.array(
-        [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float), [1.0, 0.0, 1.6])) for i, c in enumerate(CAMS)}
+        [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float), [1.0, 0.0, 1.6])) for i, c in enumerate(cams)}
     origin = np.array([100.0 * seed, 40.0, 0.0])
     frames, annotations = [], {}
     with SceneWriter(out) as w:
         for f in range(N_FRAMES):
             t = 0.5 * f
             ego = make_transform(yaw_to_matrix(0.05 * t), origin + [4.0 * t, 0.0, 0.0])
-            images = {c: w.write_image(f"img/{c}/{f}.png", np.full((8, 16, 3), 20 * f + i, np.uint8))
-                      for i, c in enumerate(CAMS)}
+            images = {c: w.write_image(f"img/{i}/{f}.png", np.full((8, 16, 3), 20 * f + i, np.uint8))
+                      for i, c in enumerate(cams)}
             token = f"{name}-{f}"
             frames.append(Frame(token, 1_600_000_000_000_000 + 500_000 * f, ego, images))
             annotations[token] = [
@@ -225,3 +225,25 @@ def test_devkit_failure_surfaces_with_its_captured_output(tmp_path, scenes_dir, 
     captured = capsys.readouterr()
     assert "devkit says: something broke" in captured.err
     assert captured.out == ""
+
+
+def test_long_tokens_and_odd_camera_names_never_become_file_names(tmp_path):
+    """The temporary nuScenes dataroot names its files by hashes: 250-character tokens and a 300-character
+    camera name once exceeded the 255-byte file name limit (OSError), and a camera named with "../" made
+    eval write links outside the dataroot."""
+    escape = "../" * 30 + str(tmp_path / "escaped").lstrip("/")
+    name = "s" * 250
+    _make_scene(tmp_path / "scenes" / "a", name, 0, cams=(escape, "C" * 300))
+    results = ground_truth_results(load_scenes([tmp_path / "scenes"]), include_hidden=True, score=0.9)
+    assert len(next(iter(results))) == 252
+    m = _score(tmp_path, results, tmp_path / "scenes")
+    assert m["recall"] == 1.0 and m["ids"] == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scenes", "tracks.json"]
+
+
+def test_a_camera_named_like_the_lidar_is_refused(tmp_path):
+    _make_scene(tmp_path / "scenes" / "a", "a", 0, cams=("CAM_FRONT", "LIDAR_TOP"))
+    results = ground_truth_results(load_scenes([tmp_path / "scenes"]), include_hidden=True, score=0.9)
+    with pytest.raises(InputError) as e:
+        _score(tmp_path, results, tmp_path / "scenes")
+    assert e.value.file == str(tmp_path / "scenes" / "a" / "scene.json") and e.value.field == "cameras.LIDAR_TOP"

@@ -117,3 +117,18 @@ def test_preprocess_refuses_wrong_camera_count(tmp_path):
     with pytest.raises(InputError) as e:
         preprocess_frame(scene, scene.frames[0], CONFIG)
     assert e.value.field == "cameras"
+
+
+def test_each_image_is_decoded_once_per_frame(tmp_path, monkeypatch):
+    """Reading the scene checks headers only; preprocessing decodes each camera image once (the old code also
+    decoded every image while reading the scene). The real decoder runs; the wrapper only counts."""
+    import cv2
+    decoded = []
+    real = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda buf, flags: decoded.append(len(buf)) or real(buf, flags))
+    cams = six_cameras()
+    scene = write_scene(tmp_path / "s", cams, [[(f, v, 0) for v in range(6)] for f in range(3)])
+    assert decoded == []
+    for frame in scene.frames:
+        preprocess_frame(scene, frame, CONFIG)
+    assert len(decoded) == 3 * 6

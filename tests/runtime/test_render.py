@@ -253,7 +253,7 @@ def test_an_image_failing_mid_video_leaves_no_partial_file(moving_scene, tmp_pat
     out = tmp_path / "out" / "video.mp4"
     with pytest.raises(InputError) as e:
         render_video(broken, results, out)
-    assert e.value.field == "frames[tok2].images.CAM_BACK"
+    assert e.value.field == "frames[2].images.CAM_BACK"
     assert sorted(p.name for p in out.parent.iterdir()) == []
 
 

@@ -159,3 +159,65 @@ def test_read_refuses_malformed_json(tmp_path):
         read_submission(path)
     assert e.value.file == str(path)
     assert e.value.field == "<file>"
+
+
+def _read_text(tmp_path, text: str, expected_tokens=TOKENS) -> InputError:
+    path = tmp_path / "tracks.json"
+    path.write_text(text)
+    with pytest.raises(InputError) as e:
+        read_submission(path, expected_tokens)
+    assert e.value.file == str(path) and "\n" not in str(e.value)
+    return e.value
+
+
+def test_duplicate_key_is_refused(tmp_path):
+    text = json.dumps(_valid()).replace('"tracking_score": 0.75', '"tracking_score": 0.75, "tracking_score": 0.1', 1)
+    e = _read_text(tmp_path, text)
+    assert e.field == "results.tok-a[0].tracking_score" and "duplicate key" in e.problem
+
+
+def test_deep_nesting_is_one_line_not_a_recursion_error(tmp_path):
+    e = _read_text(tmp_path, '{"meta": ' + "[" * 200_000 + "]" * 200_000 + "}")
+    assert (e.field, e.problem) == ("<file>", "nested deeper than 64 levels at line 1")
+
+
+def test_huge_integer_is_refused_not_an_overflow_error(tmp_path):
+    text = json.dumps(_valid()).replace('"tracking_score": 0.75', '"tracking_score": 1' + "0" * 400, 1)
+    e = _read_text(tmp_path, text)
+    assert e.field == "results.tok-a[0].tracking_score" and "out of the 64-bit range" in e.problem
+
+
+def test_huge_integer_in_memory_is_refused_not_an_overflow_error():
+    obj = _valid()
+    obj["results"]["tok-b"][0]["velocity"][0] = 10 ** 400
+    assert _field_of_error(obj) == "results.tok-b[0].velocity"
+    obj = _valid()
+    obj["results"]["tok-b"][0]["tracking_score"] = 10 ** 400
+    assert _field_of_error(obj) == "results.tok-b[0].tracking_score"
+
+
+def test_nan_token_is_refused_even_where_no_number_is_checked(tmp_path):
+    obj = _valid()
+    obj["meta"]["note"] = "NAN"
+    e = _read_text(tmp_path, json.dumps(obj).replace('"NAN"', "NaN"))
+    assert (e.field, e.problem) == ("meta.note", "NaN is not valid JSON: numbers must be finite")
+
+
+def test_float32_overflow_is_refused():
+    obj = _valid()
+    obj["results"]["tok-a"][1]["translation"][2] = 1e308
+    assert _field_of_error(obj) == "results.tok-a[1].translation"
+
+
+def test_a_token_with_a_newline_stays_one_line():
+    obj = _valid()
+    obj["results"]["tok\nz"] = []
+    with pytest.raises(InputError) as e:
+        validate_submission(obj, "tracks.json", TOKENS)
+    assert e.value.field == "results.tok\\nz" and "\n" not in str(e.value)
+
+
+def test_a_directory_is_not_a_file(tmp_path):
+    with pytest.raises(InputError) as e:
+        read_submission(tmp_path)
+    assert (e.value.field, e.value.problem) == ("<file>", "not a file (a directory)")

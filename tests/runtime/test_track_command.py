@@ -90,7 +90,7 @@ def test_track_command_refuses_bad_thresholds_in_one_line(tmp_path):
     r = cli("track", "--ckpt", "x.pt", "--scene", str(tmp_path / "scene"), "--out", str(tmp_path / "t.json"),
             "--keep", "1.5")
     assert r.returncode == 2
-    assert r.stderr.count("\n") == 1 and "thresholds.keep" in r.stderr
+    assert r.stderr == "error: <command line>: --keep: expected a score in [0, 1], got 1.5\n"
 
 
 def test_track_command_runs_a_fresh_tiny_checkpoint_end_to_end(tmp_path):

@@ -158,12 +158,51 @@ def test_track_table_arrays_stay_equal_length():
 
 def test_thresholds_round_trip_and_validation():
     th = TrackerThresholds()
-    assert th.to_dict() == {"birth": 0.4, "keep": 0.35, "max_misses": 5}
+    assert th.to_dict() == {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 1000}
     assert TrackerThresholds.from_dict(th.to_dict()) == th
     assert TrackerThresholds.from_dict({"keep": 0.2}) == TrackerThresholds(keep=0.2)
+    assert TrackerThresholds.from_dict({"max_tracks": 7}) == TrackerThresholds(max_tracks=7)
     for bad, field in [({"birth": 1.5}, "thresholds.birth"), ({"keep": "x"}, "thresholds.keep"),
                        ({"max_misses": 0}, "thresholds.max_misses"), ({"max_misses": 2.0}, "thresholds.max_misses"),
-                       ({"other": 1}, "thresholds.other")]:
+                       ({"other": 1}, "thresholds.other"), ({"max_tracks": 0}, "thresholds.max_tracks"),
+                       ({"max_tracks": 100_001}, "thresholds.max_tracks"), ({"max_tracks": 5.0}, "thresholds.max_tracks"),
+                       ({"max_tracks": True}, "thresholds.max_tracks"), ({"birth": float("nan")}, "thresholds.birth")]:
         with pytest.raises(InputError) as e:
             TrackerThresholds.from_dict(bad)
         assert e.value.field == field
+
+
+CAP_WARNING = "warning: more than 5 tracks (thresholds.max_tracks); the lowest-scoring ones are dropped\n"
+
+
+def test_over_max_tracks_the_lowest_scores_are_dropped_and_said_once(capsys):
+    # eight parked cars, scores rising with the index: cars 3..7 score highest and are born as ids 0..4
+    objects = [fake.ScriptedObject(position=(10.0 + 4 * i, -6.0, 0.5), velocity=(0.0, 0.0)) for i in range(8)]
+    scores = {i: 0.5 + 0.05 * i for i in range(8)}
+    graphs = fake.ScriptedGraphs(objects, [scores] * 3)
+    tracker = Tracker(graphs, TrackerThresholds(max_tracks=5))
+    for f in range(3):
+        emitted = tracker.step(*graphs.step_inputs(f))
+        # from frame 1 on, cars 0..2 are fresh detections again (no track holds them) and lose to the five
+        assert tracker.tracks.id.tolist() == [0, 1, 2, 3, 4]
+        assert [b["tracking_id"] for b in emitted] == ["4", "3", "2", "1", "0"]
+        np.testing.assert_allclose([b["tracking_score"] for b in emitted], [0.85, 0.8, 0.75, 0.7, 0.65], atol=1e-6)
+    assert tracker.next_id == 5  # a birth that is dropped at once takes no id
+    assert capsys.readouterr().err == CAP_WARNING  # once per Tracker, not once per frame
+
+
+def test_with_keep_0_the_table_stops_growing_at_max_tracks(capsys):
+    # One new car a frame, seen once and then hidden: with keep 0 no track ever misses, so without a cap the
+    # table would hold every car ever seen. The newest (0.9) outranks the hidden ones (0.1); among those equal
+    # scores the older tracks stay.
+    objects = [fake.ScriptedObject(position=(10.0 + 3 * i, 5.0, 0.5), velocity=(0.0, 0.0)) for i in range(9)]
+    graphs = fake.ScriptedGraphs(objects, [{f: 0.9} for f in range(9)])
+    tracker = Tracker(graphs, TrackerThresholds(keep=0.0, max_tracks=5))
+    tables = []
+    for f in range(9):
+        tracker.step(*graphs.step_inputs(f))
+        tables.append(tracker.tracks.id.tolist())
+    assert tables == [[0], [0, 1], [0, 1, 2], [0, 1, 2, 3], [0, 1, 2, 3, 4],
+                      [0, 1, 2, 3, 5], [0, 1, 2, 3, 6], [0, 1, 2, 3, 7], [0, 1, 2, 3, 8]]
+    assert capsys.readouterr().err == CAP_WARNING
+    assert Tracker(graphs, TrackerThresholds()).thresholds.max_tracks == 1000  # the default

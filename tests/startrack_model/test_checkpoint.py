@@ -2,13 +2,14 @@
 
 import io
 import pickle
+import zipfile
 
 import pytest
 import torch
 
 from runtime.errors import InputError
 from runtime.fields import file_sha256
-from startrack_model.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
+from startrack_model.checkpoint import CHECKPOINT_FORMAT, TRAIN_SLACK_BYTES, load_checkpoint, save_checkpoint
 
 from small_model_setup import SMALL, frame_inputs, randomize, small_model
 
@@ -151,3 +152,55 @@ def _refused_prefix(path):
         load_checkpoint(path)
     assert e.value.file == str(path) and e.value.field.startswith("model."), e.value
     return e.value
+
+
+def _rezip(src, dst, compression):
+    """The same members in the same order, written again with `compression`."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", compression=compression) as zout:
+        for info in zin.infolist():
+            zout.writestr(info.filename, zin.read(info.filename))
+
+
+def test_a_compressed_member_is_refused_before_torch_inflates_it(tmp_path):
+    d = _good_dict()
+    torch.save(dict(d, meta={"pad": torch.zeros(1 << 20)}), tmp_path / "plain.pt")  # 4 MB of zeros
+    _rezip(tmp_path / "plain.pt", tmp_path / "bomb.pt", zipfile.ZIP_DEFLATED)
+    assert (tmp_path / "bomb.pt").stat().st_size < 0.2 * (tmp_path / "plain.pt").stat().st_size
+    assert torch.load(tmp_path / "bomb.pt", weights_only=True)["meta"]["pad"].numel() == 1 << 20  # torch would
+    err = _refused(tmp_path / "bomb.pt", "plain/data.pkl")  # members are named after the file torch.save wrote
+    assert "compressed" in err.problem
+    _rezip(tmp_path / "plain.pt", tmp_path / "stored.pt", zipfile.ZIP_STORED)
+    _refused(tmp_path / "stored.pt", "meta.pad")  # stored is fine, but meta never holds a tensor
+
+
+def test_meta_holds_plain_values_only(tmp_path):
+    d = _good_dict()
+    for meta, field in (({"a": [1, {"b": torch.ones(2)}]}, "meta.a[1].b"), ({"x": float("nan")}, "meta.x"),
+                        ({1: "int key"}, "meta"), ({"deep": _nested(40)}, None)):
+        torch.save(dict(d, meta=meta), tmp_path / "x.pt")
+        with pytest.raises(InputError) as e:
+            load_checkpoint(tmp_path / "x.pt")
+        assert e.value.field == field if field else e.value.field.startswith("meta.deep"), e.value
+    torch.save(dict(d, meta={"ok": [1, 2.5, "s", None, True, {"k": []}]}), tmp_path / "ok.pt")
+    load_checkpoint(tmp_path / "ok.pt")
+
+
+def _nested(depth):
+    value = []
+    for _ in range(depth):
+        value = [value]
+    return value
+
+
+def test_training_state_is_bounded_by_what_the_config_implies(tmp_path):
+    d = _good_dict()
+    moments = {k: v.clone() for k, v in d["model"].items() if v.is_floating_point()}
+    adam = {"state": {i: {"step": torch.tensor(3.0), "exp_avg": m, "exp_avg_sq": m.clone()}
+                      for i, m in enumerate(moments.values())}}
+    torch.save(dict(d, train={"optimizer": adam}), tmp_path / "adam.pt")
+    load_checkpoint(tmp_path / "adam.pt")  # real AdamW state: two moments per weight
+    slack = torch.zeros(TRAIN_SLACK_BYTES // 4 + 1)
+    torch.save(dict(d, train={"optimizer": adam, "pad": [m.clone() for m in moments.values()], "x": slack}),
+               tmp_path / "big.pt")
+    err = _refused(tmp_path / "big.pt", "train")
+    assert "bytes of tensors" in err.problem

@@ -40,3 +40,13 @@ def test_unbuildable_values_are_refused_naming_the_field(field, value):
     with pytest.raises(InputError) as e:
         validate_config(cfg, source="x.pt")
     assert e.value.file == "x.pt" and e.value.field == f"config.{field}"
+
+
+@pytest.mark.parametrize("field,value", [("num_heads", 0), ("lmm_heads", 0), ("embed_dims", -128), ("name", 7),
+                                         ("pc_range", [float("nan")] + [1.0] * 5), ("pc_range", ["571"] * 6),
+                                         ("pc_range", [0, 0, 0, -1, 1, 1])])
+def test_a_stored_config_is_refused_naming_the_field_before_anything_divides_by_it(field, value):
+    d = dict(PRESETS["tiny"].to_dict(), **{field: value})
+    with pytest.raises(InputError) as e:
+        ModelConfig.from_dict(d, source="x.pt")
+    assert e.value.file == "x.pt" and e.value.field == f"config.{field}", e.value

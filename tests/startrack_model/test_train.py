@@ -11,6 +11,7 @@ from click.testing import CliRunner
 
 from runtime.cli import main
 from runtime.geometry import make_transform, yaw_to_matrix
+from runtime.preprocess import preprocess_frame
 from runtime.scene import read_scene
 from runtime.synth import write_scene
 from runtime.tracker import Tracker, TrackerThresholds, TrackTable
@@ -21,7 +22,7 @@ from startrack_model.checkpoint import load_checkpoint, read_checkpoint, save_ch
 from startrack_model.clip_dataset import ClipDataset, ClipFrame, FrameTargets
 from startrack_model.decoder import DecoderLayers
 from startrack_model.eager_graphs import EagerGraphs
-from startrack_model.lmm_pretrain import collect_pairs, fit_lmm
+from startrack_model.lmm_pretrain import GraphsWithoutLmm, collect_pairs, fit_lmm
 from startrack_model.losses import LossWeights
 from startrack_model.matcher import HungarianMatcher, assign_targets
 from startrack_model.train import ClipLoss, TrainOptions, TrainTracks, clip_index, train
@@ -295,6 +296,24 @@ def test_lmm_pretraining_lowers_its_mse_and_touches_nothing_else(data):
     for k, v in model.state_dict().items():
         if not k.startswith("lmm."):
             assert torch.equal(v, others_before[k]), k
+
+
+def test_lmm_pairs_need_the_track_shown_at_t_and_at_t_plus_1(data):
+    torch.manual_seed(0)
+    model = build_model(SIX_CAMS).eval()
+    randomize(model, std=0.05)
+    scene = read_scene(next(data.iterdir()))
+    # birth 0: every query is born and no track is ever removed, so keep decides only which pairs count
+    tracker, scores = Tracker(GraphsWithoutLmm(model), TrackerThresholds(birth=0.0, keep=0.0)), []
+    for frame in scene.frames:
+        tracker.step(*preprocess_frame(scene, frame, tracker.graphs.config), frame.ego_to_world, frame.timestamp_us)
+        scores.append(dict(zip(tracker.tracks.id.tolist(), tracker.tracks.score.tolist())))
+    th = TrackerThresholds(birth=0.0, keep=float(np.median(list(scores[1].values()))))  # half the tracks miss
+    shown = [{i: s >= th.keep for i, s in frame.items()} for frame in scores]
+    both = sum(1 for t in range(len(shown) - 1) for i, ok in shown[t].items() if ok and shown[t + 1].get(i))
+    at_t = sum(1 for t in range(len(shown) - 1) for i, ok in shown[t].items() if ok and i in shown[t + 1])
+    assert 0 < both < at_t  # the case exists in this scene
+    assert len(collect_pairs(model, [scene], th)) == both
 
 
 def test_pretrain_command_refuses_a_model_that_keeps_no_tracks(data, tmp_path):
