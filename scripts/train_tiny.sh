@@ -25,9 +25,9 @@ FRAMES=${FRAMES:-40}  # 0.5 s apart: 20 s, like a nuScenes scene
 LMM_SCENES=${LMM_SCENES:-20}
 STAGE1_STEPS=${STAGE1_STEPS:-8000}
 STAGE1_LR=${STAGE1_LR:-3e-4}
-AUX_WEIGHT=${AUX_WEIGHT:-0}
+AUX_WEIGHT=${AUX_WEIGHT:-1.0}
 LMM_STEPS=${LMM_STEPS:-1500}
-STAGE3_STEPS=${STAGE3_STEPS:-1200}
+STAGE3_STEPS=${STAGE3_STEPS:-300}
 STAGE3_LR=${STAGE3_LR:-1e-4}
 SEEDS=${SEEDS:-"0 1"}
 GRID=${GRID:-"0.4/0.35 0.3/0.25 0.25/0.2 0.2/0.15"}
@@ -87,21 +87,25 @@ echo "thresholds chosen on the validation split: birth $BIRTH keep $KEEP"
 [ -f "$WORK/stage2_lmm.pt" ] || $STARTRACK train --pretrain-lmm --init "$WORK/stage1.pt" --data "$WORK/lmm_data" \
   --out "$WORK/stage2_lmm.pt" --steps "$LMM_STEPS" --lr 1e-3 --threads "$THREADS" --birth "$BIRTH" --keep "$KEEP"
 
+s=$STAGE3_STEPS  # each stage-3 run also keeps a model-only copy NAME.step$s.pt of its end
 for seed in $SEEDS; do
-  train_stage "$WORK/startrack_s$seed.pt" "$STAGE3_STEPS" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" \
-    --seed "$seed" --freeze backbone
-  train_stage "$WORK/no_lmm_s$seed.pt" "$STAGE3_STEPS" --init "$WORK/stage1.pt" --lr "$STAGE3_LR" \
-    --seed "$seed" --freeze backbone --freeze lmm
-  train_stage "$WORK/no_embedding_s$seed.pt" "$STAGE3_STEPS" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" \
-    --seed "$seed" --freeze backbone --freeze track_embedding
+  train_stage "$WORK/startrack_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" \
+    --seed "$seed" --freeze backbone --snapshot-every "$s"
+  train_stage "$WORK/no_lmm_s$seed.pt" "$s" --init "$WORK/stage1.pt" --lr "$STAGE3_LR" \
+    --seed "$seed" --freeze backbone --freeze lmm --snapshot-every "$s"
+  train_stage "$WORK/no_embedding_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" \
+    --seed "$seed" --freeze backbone --freeze track_embedding --snapshot-every "$s"
 done
 
-# The held-out split, once, at the chosen thresholds and at MUTR3D's.
-for ckpt in "$WORK"/startrack_s*.pt "$WORK"/no_lmm_s*.pt "$WORK"/no_embedding_s*.pt; do
-  $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/heldout" --out "$WORK/heldout.json" --threads "$THREADS" \
-    --thresholds "$BIRTH/$KEEP" --thresholds 0.4/0.35 "$ckpt"
-done
+# The held-out split, once, at the chosen thresholds and at MUTR3D's (the same pair twice when they agree).
+if [ ! -f "$WORK/heldout.json" ]; then
+  $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/heldout" --out "$WORK/heldout.json.partial" \
+    --threads "$THREADS" --thresholds "$BIRTH/$KEEP" --thresholds 0.4/0.35 \
+    "$WORK"/startrack_s*.step"$s".pt "$WORK"/no_lmm_s*.step"$s".pt "$WORK"/no_embedding_s*.step"$s".pt
+  mv "$WORK/heldout.json.partial" "$WORK/heldout.json"
+fi
 
 first_seed=${SEEDS%% *}
-$STARTRACK export --ckpt "$WORK/startrack_s$first_seed.pt" --out "$WORK/artifacts" --birth "$BIRTH" --keep "$KEEP" --force
-echo "done: $WORK/startrack_s$first_seed.pt exported to $WORK/artifacts; scores in $WORK/heldout.json"
+cp "$WORK/startrack_s$first_seed.step$s.pt" "$WORK/tiny.pt"
+$STARTRACK export --ckpt "$WORK/tiny.pt" --out "$WORK/tiny" --birth "$BIRTH" --keep "$KEEP" --force
+echo "done: $WORK/tiny.pt and $WORK/tiny (copy both to artifacts/ to ship); held-out scores in $WORK/heldout.json"

@@ -125,7 +125,7 @@ def test_bad_config(tmp_path):
     torch.save(dict(d, config=dict(d["config"], backbone_depth=20)), tmp_path / "b.pt")
     _refused(tmp_path / "b.pt", "config.backbone_depth")
     torch.save(dict(d, config=dict(d["config"], pc_range=["a"] * 6)), tmp_path / "c.pt")
-    _refused(tmp_path / "c.pt", "config")
+    _refused(tmp_path / "c.pt", "config.pc_range")
 
 
 def test_saved_file_is_a_plain_zip_archive(tmp_path):
