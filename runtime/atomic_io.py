@@ -294,16 +294,24 @@ def replacing_allowed(target: str | Path) -> Iterator[None]:
         _FORCED.reset(token)
 
 
+def _replaceable_mode(target: Path, field: str) -> int | None:
+    """The st_mode of what sits at a directory output (None: nothing); a FIFO, device or socket is never
+    replaced, not even with force."""
+    st = _lstat(target, field)
+    if st is None:
+        return None
+    if not (stat.S_ISDIR(st.st_mode) or stat.S_ISREG(st.st_mode) or stat.S_ISLNK(st.st_mode)):
+        raise InputError(target, field, f"is a {_kind(st.st_mode)}; only a directory is replaced")
+    return st.st_mode
+
+
 def _check_dir_target(target: Path, field: str, force: bool, formats: dict[str, str] | None) -> None:
     """A directory output replaces an empty directory, or one holding a format file of the same family as the
     new one (`formats`; None before the new one exists: any format file), or with force any directory, file
     or link."""
-    st = _lstat(target, field)
-    if st is None:
+    mode = _replaceable_mode(target, field)
+    if mode is None:
         return
-    mode = st.st_mode
-    if not (stat.S_ISDIR(mode) or stat.S_ISREG(mode) or stat.S_ISLNK(mode)):
-        raise InputError(target, field, f"is a {_kind(mode)}; only a directory is replaced")
     if force:
         return
     if not stat.S_ISDIR(mode):
@@ -427,12 +435,9 @@ def check_output(path, field: str, kind: str = "file", inputs: Iterable[tuple[st
 
 
 def _check_dir_output(target: Path, field: str, own: tuple[str, str] | None, force: bool, strict: bool) -> None:
-    st = _lstat(target, field)
-    if st is None:
+    mode = _replaceable_mode(target, field)
+    if mode is None:
         return
-    mode = st.st_mode
-    if not (stat.S_ISDIR(mode) or stat.S_ISREG(mode) or stat.S_ISLNK(mode)):
-        raise InputError(target, field, f"is a {_kind(mode)}; only a directory is replaced")
     if stat.S_ISDIR(mode) and _is_empty_dir(target):
         return
     recognised = stat.S_ISDIR(mode) and own is not None and holds_format(target, *own)
