@@ -63,8 +63,9 @@ from runtime.commands.init import init  # noqa: E402
 main.add_command(init)
 from runtime.commands.export import export  # noqa: E402
 main.add_command(export)
-from runtime.commands.infer import infer  # noqa: E402
+from runtime.commands.infer import infer, merge  # noqa: E402
 main.add_command(infer)
+main.add_command(merge)
 from runtime.commands.parity import parity  # noqa: E402
 main.add_command(parity)
 from runtime.commands.synth import synth  # noqa: E402

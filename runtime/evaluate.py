@@ -16,7 +16,7 @@ from runtime.atomic_io import write_json_atomic
 from runtime.errors import InputError
 from runtime.nuscenes_tables import SPLIT_NAME, VERSION, build_tables
 from runtime.scene import Scene, read_scene
-from runtime.submission import read_submission, validate_submission, write_submission
+from runtime.submission import read_submission, read_submissions, validate_submission, write_submission
 
 CONFIG_NAME = "tracking_nips_2019"
 # (column title, key in the devkit's metrics summary, print format)
@@ -92,15 +92,7 @@ def merge_submissions(paths: list, frame_tokens: list[str]) -> dict:
     if len(paths) == 1:
         submission = read_submission(paths[0], expected_tokens=frame_tokens)
     else:
-        submission, origin = {"meta": None, "results": {}}, {}
-        for p in paths:
-            part = read_submission(p)
-            submission["meta"] = submission["meta"] or part["meta"]
-            for token, boxes in part["results"].items():
-                if token in origin:
-                    raise InputError(p, f"results.{token}", f"frame also in {origin[token]}")
-                origin[token] = p
-                submission["results"][token] = boxes
+        submission = read_submissions(paths)
         validate_submission(submission, " + ".join(map(str, paths)), expected_tokens=frame_tokens)
     if not any(submission["results"].values()):
         # The devkit's box filter needs one box to find the class field and would crash.

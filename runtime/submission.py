@@ -47,6 +47,26 @@ def read_submission(path: str | Path, expected_tokens: Iterable[str] | None = No
     return obj
 
 
+def merge_results(parts: Iterable[tuple[str | Path, Mapping]]) -> dict:
+    """(source, {token: boxes}) parts -> one {token: boxes}, tokens in sorted order, so that the same frames give
+    the same bytes however they were split into parts; a token in two parts is refused, naming both."""
+    merged, origin = {}, {}
+    for source, results in parts:
+        for token, boxes in results.items():
+            if token in origin:
+                raise InputError(source, f"results.{key_name(token)}", f"frame also in {origin[token]}")
+            origin[token] = source
+            merged[token] = boxes
+    return {token: merged[token] for token in sorted(merged)}
+
+
+def read_submissions(paths: Iterable[str | Path]) -> dict:
+    """Several submission files (e.g. shards of one split) -> one submission: meta from the first, results
+    merged by merge_results."""
+    parts = [(p, read_submission(p)) for p in paths]
+    return {"meta": parts[0][1]["meta"], "results": merge_results((p, sub["results"]) for p, sub in parts)}
+
+
 def validate_submission(obj, source: str | Path, expected_tokens: Iterable[str] | None = None) -> None:
     """Check `obj` against the nuScenes tracking submission format.
 
