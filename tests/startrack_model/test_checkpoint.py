@@ -2,6 +2,8 @@
 
 import io
 import pickle
+import subprocess
+import sys
 import zipfile
 
 import pytest
@@ -204,3 +206,12 @@ def test_training_state_is_bounded_by_what_the_config_implies(tmp_path):
                tmp_path / "big.pt")
     err = _refused(tmp_path / "big.pt", "train")
     assert "bytes of tensors" in err.problem
+
+
+def test_a_raw_pickle_is_one_line_with_no_torch_warning_before_it(tmp_path):
+    path = tmp_path / "raw.pt"
+    path.write_bytes(pickle.dumps({"format": CHECKPOINT_FORMAT}, protocol=2))  # not a torch zip archive
+    r = subprocess.run([sys.executable, "-m", "runtime", "export", "--ckpt", str(path), "--out", str(tmp_path / "art")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith(f"error: {path}: file: "), r.stderr
