@@ -66,16 +66,18 @@ def _check_archive(path: Path) -> None:
         raise InputError(path, "file", f"members declare {declared} bytes, more than the file's {path.stat().st_size}")
 
 
-def _tensor_bytes(obj, depth: int = 0) -> int:
-    if isinstance(obj, torch.Tensor):
-        return obj.numel() * obj.element_size()
-    if depth > 32:
-        return 0
-    if isinstance(obj, dict):
-        return sum(_tensor_bytes(v, depth + 1) for v in obj.values())
-    if isinstance(obj, (list, tuple)):
-        return sum(_tensor_bytes(v, depth + 1) for v in obj)
-    return 0
+def _tensor_bytes(obj) -> int:
+    """Bytes of every tensor inside obj, at any depth (an explicit stack: no nesting hides a tensor)."""
+    total, stack = 0, [obj]
+    while stack:
+        x = stack.pop()
+        if isinstance(x, torch.Tensor):
+            total += x.numel() * x.element_size()
+        elif isinstance(x, dict):
+            stack.extend(x.values())
+        elif isinstance(x, (list, tuple)):
+            stack.extend(x)
+    return total
 
 
 def _check_meta(path: Path, value, field: str = "meta", depth: int = 0) -> None:

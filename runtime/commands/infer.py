@@ -96,32 +96,31 @@ def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: st
         results = track_scene(graphs, read_scene(scene_dir), thresholds)
     else:
         dirs = [str(d) for d in shard_of(find_scene_dirs(scenes), parse_shard(shard))]
-        for d in dirs:
-            read_scene(d)  # every scene is valid before the first is tracked
-        results = _track_many(dirs, graphs, onnx_dir, provider, threads, thresholds, jobs)
+        read = [read_scene(d) for d in dirs]  # every scene is valid before the first is tracked
+        results = _track_many(read, graphs, onnx_dir, provider, threads, thresholds, jobs)
     write_submission(out, results)
     click.echo(f"wrote {sum(map(len, results.values()))} boxes over {len(results)} frames to {out}", err=True)
 
 
-def _track_many(dirs: list[str], graphs: OrtGraphs, onnx_dir: str, provider: str, threads: int | None,
+def _track_many(scenes: list, graphs: OrtGraphs, onnx_dir: str, provider: str, threads: int | None,
                 thresholds: TrackerThresholds, jobs: int) -> dict:
-    """Every scene as an independent job, results merged by token (the same bytes whatever the jobs)."""
+    """Every scene as an independent job, results merged by token (the same bytes whatever the jobs). In a
+    pool each worker reads its scene again: a process gets a path, not the parent's Scene."""
     parts = {}
-    with progressbar(length=len(dirs), label="scenes") as bar:
-        if jobs == 1 or len(dirs) <= 1:
-            _WORKER.update(graphs=graphs, thresholds=thresholds)
-            for d in dirs:
-                parts[d] = _track_dir(d)[1]
+    with progressbar(length=len(scenes), label="scenes") as bar:
+        if jobs == 1 or len(scenes) <= 1:
+            for scene in scenes:
+                parts[str(scene.root)] = track_scene(graphs, scene, thresholds, progress=False)
                 bar.update(1)
         else:
             # spawn, not fork: the parent already runs onnxruntime's thread pools
-            with ProcessPoolExecutor(max_workers=min(jobs, len(dirs)), initializer=_start_worker,
+            with ProcessPoolExecutor(max_workers=min(jobs, len(scenes)), initializer=_start_worker,
                                      mp_context=multiprocessing.get_context("spawn"),
                                      initargs=(onnx_dir, provider, threads, thresholds.to_dict())) as pool:
-                for d, results in pool.map(_track_dir, dirs):
+                for d, results in pool.map(_track_dir, [str(scene.root) for scene in scenes]):
                     parts[d] = results
                     bar.update(1)
-    return merge_results((Path(d) / "scene.json", parts[d]) for d in dirs)
+    return merge_results((Path(d) / "scene.json", results) for d, results in parts.items())
 
 
 @click.command("merge")
