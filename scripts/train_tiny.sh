@@ -8,9 +8,13 @@
 #            learning curves; 8 held-out scenes (seed 2000) scored once at the end. The demo's seed is 1000.
 #   stage 1  detection on single frames (--clip-len 1: DETR3D needs no clips, each step costs a third), from
 #            scratch, with the dense auxiliary loss when AUX_WEIGHT > 0 (training only; not in any graph).
+#   stage 1  continued: --resume to STAGE1_RESUME_STEPS (the cosine schedule restarts from the saved state).
+#   stage 1b a second single-frame schedule from the stage-1 weights (a fresh optimiser and warmup), with
+#            DN_QUERIES denoising queries a frame (DN-DETR; training only, not in any graph) when > 0.
 #   choose   birth/keep: the pair with the best AMOTA on the validation split (never the held-out one).
 #   stage 2  LMM pretraining (paper Sec. IV-A) on the tracks of the stage-1 model without LMM.
-#   stage 3  STAR-Track: 3-frame clips with the backbone + FPN fixed (paper), LMM and track embedding learning.
+#   stage 3  STAR-Track: 3-frame clips with the backbone + FPN fixed (paper), LMM and track embedding learning,
+#            the backbone features read from a cache filled on first use (the same loss as live features).
 #   ablate   the same stage 3 without the LMM (kept at its exact identity) and without the track embedding
 #            (kept at its exact identity), over SEEDS, scored on the held-out split.
 #
@@ -25,6 +29,10 @@ FRAMES=${FRAMES:-40}  # 0.5 s apart: 20 s, like a nuScenes scene
 LMM_SCENES=${LMM_SCENES:-20}
 STAGE1_STEPS=${STAGE1_STEPS:-8000}
 STAGE1_LR=${STAGE1_LR:-3e-4}
+STAGE1_RESUME_STEPS=${STAGE1_RESUME_STEPS:-12000}
+STAGE1B_STEPS=${STAGE1B_STEPS:-6000}
+STAGE1B_LR=${STAGE1B_LR:-2e-4}
+DN_QUERIES=${DN_QUERIES:-100}
 AUX_WEIGHT=${AUX_WEIGHT:-1.0}
 LMM_STEPS=${LMM_STEPS:-1500}
 STAGE3_STEPS=${STAGE3_STEPS:-300}
@@ -57,10 +65,15 @@ if [ ! -d "$WORK/lmm_data" ]; then  # LMM pretraining tracks 20 of the training 
 fi
 
 # train_stage OUT STEPS ARGS...: start the stage, or resume it when OUT exists (a finished stage returns at once).
+step_of() {  # the step a checkpoint written by startrack train has reached
+  $PYTHON -c "import sys, torch; print(torch.load(sys.argv[1], map_location='cpu', weights_only=True, mmap=True)['meta']['step'])" "$1"
+}
 train_stage() {
   local out=$1 steps=$2
   shift 2
-  if [ -f "$out" ]; then
+  if [ -f "$out" ] && [ "$(step_of "$out")" -ge "$steps" ]; then
+    return 0  # done (stage 1 is later resumed past its first schedule)
+  elif [ -f "$out" ]; then
     $STARTRACK train --data "$WORK/train" --out "$out" --resume --steps "$steps" --threads "$THREADS"
   else
     $STARTRACK train --data "$WORK/train" --out "$out" --steps "$steps" --threads "$THREADS" "$@"
@@ -69,12 +82,16 @@ train_stage() {
 
 train_stage "$WORK/stage1.pt" "$STAGE1_STEPS" --config tiny --clip-len 1 --lr "$STAGE1_LR" \
   --aux-weight "$AUX_WEIGHT" --snapshot-every 2000 --save-every 250
+[ "$STAGE1_RESUME_STEPS" -gt "$STAGE1_STEPS" ] && train_stage "$WORK/stage1.pt" "$STAGE1_RESUME_STEPS"
+train_stage "$WORK/stage1b.pt" "$STAGE1B_STEPS" --init "$WORK/stage1.pt" --clip-len 1 --lr "$STAGE1B_LR" \
+  --aux-weight "$AUX_WEIGHT" --dn-queries "$DN_QUERIES" --snapshot-every 2000 --save-every 250
+S1="$WORK/stage1b.pt"
 
 # Thresholds: the grid on the validation split, best AMOTA wins (ties: the higher birth).
 grid_args=()
 for pair in $GRID; do grid_args+=(--thresholds "$pair"); done
 [ -f "$WORK/val_grid.json" ] || $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/val" --out "$WORK/val_grid.json" \
-  --threads "$THREADS" "${grid_args[@]}" "$WORK/stage1.pt"
+  --threads "$THREADS" "${grid_args[@]}" "$S1"
 read -r BIRTH KEEP < <($PYTHON - "$WORK/val_grid.json" <<'EOF'
 import json, sys
 rows = [r for r in json.load(open(sys.argv[1])) if r["amota"] is not None]
@@ -84,17 +101,17 @@ EOF
 )
 echo "thresholds chosen on the validation split: birth $BIRTH keep $KEEP"
 
-[ -f "$WORK/stage2_lmm.pt" ] || $STARTRACK train --pretrain-lmm --init "$WORK/stage1.pt" --data "$WORK/lmm_data" \
+[ -f "$WORK/stage2_lmm.pt" ] || $STARTRACK train --pretrain-lmm --init "$S1" --data "$WORK/lmm_data" \
   --out "$WORK/stage2_lmm.pt" --steps "$LMM_STEPS" --lr 1e-3 --threads "$THREADS" --birth "$BIRTH" --keep "$KEEP"
 
 s=$STAGE3_STEPS  # each stage-3 run also keeps a model-only copy NAME.step$s.pt of its end
 for seed in $SEEDS; do
   train_stage "$WORK/startrack_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" \
-    --seed "$seed" --freeze backbone --snapshot-every "$s"
-  train_stage "$WORK/no_lmm_s$seed.pt" "$s" --init "$WORK/stage1.pt" --lr "$STAGE3_LR" \
-    --seed "$seed" --freeze backbone --freeze lmm --snapshot-every "$s"
+    --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --snapshot-every "$s"
+  train_stage "$WORK/no_lmm_s$seed.pt" "$s" --init "$S1" --lr "$STAGE3_LR" \
+    --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --freeze lmm --snapshot-every "$s"
   train_stage "$WORK/no_embedding_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" \
-    --seed "$seed" --freeze backbone --freeze track_embedding --snapshot-every "$s"
+    --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --freeze track_embedding --snapshot-every "$s"
 done
 
 # The held-out split, once, at the chosen thresholds and at MUTR3D's (the same pair twice when they agree).

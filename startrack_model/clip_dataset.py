@@ -11,7 +11,7 @@ import numpy as np
 from runtime.errors import InputError
 from runtime.geometry import boxes_world_to_ego, quat_to_yaw
 from runtime.model_config import BOX_CODE_SIZE, TRACKING_CLASSES, ModelConfig
-from runtime.preprocess import preprocess_frame
+from runtime.preprocess import camera_order, ego_to_img, preprocess_frame
 from runtime.scene import Box, Scene, read_scene
 
 
@@ -34,6 +34,7 @@ class ClipFrame:
     ego_to_world: np.ndarray  # [4, 4] float64
     timestamp_us: int
     targets: FrameTargets
+    index: int = -1  # the frame's place in ClipDataset.frame_keys (the feature cache's row)
 
 
 def frame_targets(boxes: list[Box], ego_to_world: np.ndarray, pc_range) -> FrameTargets:
@@ -82,12 +83,16 @@ class ClipDataset:
     """Every window of clip_len consecutive frames of every scene (stride 1); item i -> [ClipFrame] * clip_len."""
 
     def __init__(self, scenes: list[Scene], config: ModelConfig, clip_len: int = 3):
+        """skip_images (set later, e.g. by the feature cache): frame index -> True when its images need no decode."""
         assert clip_len >= 1
         self.scenes = scenes
         self.config = config
         self.config_dict = config.to_dict()
         self.clip_len = clip_len
         self.clips = [(si, start) for si, s in enumerate(scenes) for start in range(len(s.frames) - clip_len + 1)]
+        self.offsets = np.cumsum([0] + [len(s.frames) for s in scenes])[:-1].tolist()  # first frame of each scene
+        self.frame_keys = [(s.name, f.token) for s in scenes for f in s.frames]  # every frame, in index order
+        self.skip_images = None
         if not self.clips:
             longest = max(len(s.frames) for s in scenes)
             raise InputError(scenes[0].root, "frames",
@@ -96,12 +101,21 @@ class ClipDataset:
     def __len__(self) -> int:
         return len(self.clips)
 
-    def frame(self, scene: Scene, k: int) -> ClipFrame:
+    def frame(self, scene: Scene, k: int, index: int = -1) -> ClipFrame:
         fr = scene.frames[k]
-        images, ego_to_img = preprocess_frame(scene, fr, self.config_dict)
+        if self.skip_images is not None and index >= 0 and self.skip_images(index):
+            images, ego_to_img = None, np.stack([ego_to_img_of(scene, cam, self.config) for cam in camera_order(scene)])
+        else:
+            images, ego_to_img = preprocess_frame(scene, fr, self.config_dict)
         targets = frame_targets(scene.annotations.get(fr.token, []), fr.ego_to_world, self.config.pc_range)
-        return ClipFrame(images, ego_to_img, np.asarray(fr.ego_to_world, np.float64), int(fr.timestamp_us), targets)
+        return ClipFrame(images, ego_to_img.astype(np.float32), np.asarray(fr.ego_to_world, np.float64),
+                         int(fr.timestamp_us), targets, index)
 
     def __getitem__(self, i: int) -> list[ClipFrame]:
         si, start = self.clips[i]
-        return [self.frame(self.scenes[si], k) for k in range(start, start + self.clip_len)]
+        return [self.frame(self.scenes[si], k, self.offsets[si] + k) for k in range(start, start + self.clip_len)]
+
+
+def ego_to_img_of(scene: Scene, cam: str, config: ModelConfig) -> np.ndarray:
+    """The projection preprocess_frame gives camera `cam`, without decoding its image."""
+    return ego_to_img(scene.cameras[cam], config.image_width, config.image_height)

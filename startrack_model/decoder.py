@@ -34,14 +34,18 @@ class MultiHeadSelfAttention(nn.Module):
     def _split(self, x: torch.Tensor) -> torch.Tensor:
         return x.reshape(x.shape[0], self.num_heads, self.head_dims).transpose(0, 1)  # [h, N, d]
 
-    def forward(self, query: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        """query, pos [N, C] -> attended values [N, C] (before the residual add)."""
+    def forward(self, query: torch.Tensor, pos: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """query, pos [N, C] -> attended values [N, C] (before the residual add). attn_mask bool [N, N], True
+        where row i may not attend to column j (training's denoising groups); the exported graph has none."""
         n = query.shape[0]
         qk = query + pos
         q = self._split(self.q_proj(qk)) * (1.0 / math.sqrt(self.head_dims))
         k = self._split(self.k_proj(qk))
         v = self._split(self.v_proj(query))
-        attn = torch.softmax(q @ k.transpose(1, 2), dim=-1)  # [h, N, N]
+        scores = q @ k.transpose(1, 2)  # [h, N, N]
+        if attn_mask is not None:
+            scores = scores.masked_fill(attn_mask, float("-inf"))
+        attn = torch.softmax(scores, dim=-1)  # [h, N, N]
         out = (attn @ v).transpose(0, 1).reshape(n, self.num_heads * self.head_dims)  # [N, C]
         return self.dropout(self.out_proj(out))
 
@@ -70,9 +74,9 @@ class DecoderLayer(nn.Module):
         self.norm3 = nn.LayerNorm(embed_dims)
 
     def forward(self, query: torch.Tensor, pos: torch.Tensor, ref: torch.Tensor, feats: list[torch.Tensor],
-                ego_to_img: torch.Tensor) -> torch.Tensor:
+                ego_to_img: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         """query, pos [N, C], ref [N, 3] -> query [N, C]."""
-        query = self.norm1(query + self.self_attn(query, pos))
+        query = self.norm1(query + self.self_attn(query, pos, attn_mask))
         query = self.norm2(query + self.cross_attn(query, pos, ref, feats, ego_to_img))
         return self.norm3(query + self.ffn(query))
 
@@ -88,11 +92,12 @@ class Decoder(nn.Module):
         self.heads = nn.ModuleList(heads)
 
     def forward(self, query: torch.Tensor, pos: torch.Tensor, ref: torch.Tensor, feats: list[torch.Tensor],
-                ego_to_img: torch.Tensor) -> DecoderLayers:
-        """query, pos [N, C], ref [N, 3] (initial), feats L x [V, C, H_l, W_l], ego_to_img [V, 4, 4]."""
+                ego_to_img: torch.Tensor, attn_mask: torch.Tensor | None = None) -> DecoderLayers:
+        """query, pos [N, C], ref [N, 3] (initial), feats L x [V, C, H_l, W_l], ego_to_img [V, 4, 4];
+        attn_mask as MultiHeadSelfAttention's (training only)."""
         outs: list[tuple[torch.Tensor, ...]] = []
         for layer, heads in zip(self.layers, self.heads):
-            query = layer(query, pos, ref, feats, ego_to_img)
+            query = layer(query, pos, ref, feats, ego_to_img, attn_mask)
             new_ref, boxes = heads.regress(query, ref)
             outs.append((query, new_ref, heads.classify(query), boxes))
             ref = new_ref.detach()

@@ -38,10 +38,17 @@ class StarTrack(nn.Module):
         return self.fpn(stages[self.fpn_start_stage - 1:])
 
     def decode(self, feats: list[torch.Tensor], ego_to_img: torch.Tensor, track_query: torch.Tensor,
-               track_ref: torch.Tensor) -> DecoderLayers:
-        """Every layer's outputs (for training); rows [0, Q) detections, [Q, Q + T) tracks in input order."""
+               track_ref: torch.Tensor, denoising_ref: torch.Tensor | None = None,
+               attn_mask: torch.Tensor | None = None) -> DecoderLayers:
+        """Every layer's outputs (for training); rows [0, Q) detections, [Q, Q + T) tracks in input order, then
+        the training-only denoising queries at denoising_ref [G*M, 3] (startrack_model.denoising): zero content,
+        positions from the track position encoder, kept apart by attn_mask."""
         content, pos, ref = self.queries(track_query, track_ref)
-        return self.decoder(content, pos, ref, feats, ego_to_img)
+        if denoising_ref is not None:
+            content = torch.cat([content, content.new_zeros(len(denoising_ref), content.shape[1])], dim=0)
+            pos = torch.cat([pos, self.queries.track_position_encoder(denoising_ref)], dim=0)
+            ref = torch.cat([ref, denoising_ref], dim=0)
+        return self.decoder(content, pos, ref, feats, ego_to_img, attn_mask)
 
     def forward(self, images: torch.Tensor, ego_to_img: torch.Tensor, track_query: torch.Tensor,
                 track_ref: torch.Tensor) -> DecoderLayers:

@@ -23,6 +23,9 @@ from startrack_model.aux_head import DenseAuxHead, dense_aux_loss, dense_targets
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from startrack_model.clip_dataset import ClipDataset, ClipFrame, load_training_scenes
+from startrack_model.decoder import DecoderLayers
+from startrack_model.denoising import denoising_attention_mask, make_denoising_queries
+from startrack_model.feature_cache import FeatureCache
 from startrack_model.losses import LossWeights, layer_losses
 from startrack_model.matcher import HungarianMatcher, assign_targets
 from startrack_model.model import StarTrack
@@ -53,6 +56,12 @@ class TrainOptions:
     aux_weight: float = 0.0
     # Also write a model-only copy <out stem>.step<N>.pt every this many steps (learning curves); 0 = never.
     snapshot_every: int = 0
+    # Denoising queries (DN-DETR, startrack_model.denoising): at most this many a frame, in groups of one per
+    # object; 0 = off. Training only, like the auxiliary head.
+    dn_queries: int = 0
+    dn_weight: float = 1.0
+    # Directory of the backbone feature cache (startrack_model.feature_cache); needs "backbone" in freeze.
+    feature_cache: str | None = None
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -95,7 +104,8 @@ class ClipLoss(nn.Module):
     """forward(clip, rng) -> (loss, stats): the whole clip's loss, a module so DDP can wrap it."""
 
     def __init__(self, model: StarTrack, *, matcher: HungarianMatcher, weights: LossWeights, p_drop: float,
-                 p_fp: float, bf16: bool, aux_head: DenseAuxHead | None = None, aux_weight: float = 0.0):
+                 p_fp: float, bf16: bool, aux_head: DenseAuxHead | None = None, aux_weight: float = 0.0,
+                 dn_queries: int = 0, dn_weight: float = 1.0, feature_cache: FeatureCache | None = None):
         super().__init__()
         self.model = model
         self.aux_head = aux_head
@@ -107,25 +117,43 @@ class ClipLoss(nn.Module):
         self.bf16 = bf16
         self.pc_range = model.config.pc_range
         self.num_queries = model.config.num_queries
+        self.dn_queries = dn_queries
+        self.dn_weight = dn_weight
+        self.feature_cache = feature_cache
 
     def forward(self, clip: list[ClipFrame], rng: np.random.Generator) -> tuple[torch.Tensor, dict]:
         """Loss = mean over frames of the sum over decoder layers of focal + L1; stats are floats."""
         device = next(self.model.parameters()).device
         tracks = TrainTracks.empty(self.model.config.embed_dims, device)
-        total, cls_sum, box_sum, aux_sum, objects = 0.0, 0.0, 0.0, 0.0, 0
+        total, cls_sum, box_sum, aux_sum, dn_sum, objects = 0.0, 0.0, 0.0, 0.0, 0.0, 0
         for k, frame in enumerate(clip):
             if k:
                 tracks = self.carry(tracks, clip[k - 1], frame)
+            n_match = self.num_queries + len(tracks.instances)
+            dn = (make_denoising_queries(frame.targets.boxes, self.pc_range, rng, max_queries=self.dn_queries)
+                  if self.dn_queries else None)
+            dn_ref = mask = None
+            if dn is not None and dn.groups:
+                dn_ref = torch.from_numpy(dn.ref).to(device)
+                mask = denoising_attention_mask(n_match, len(frame.targets), dn.groups).to(device)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.bf16):
-                feats = self.model.extract_features(torch.from_numpy(frame.images).to(device))
+                feats = self.features(frame, device)
                 out = self.model.decode(feats, torch.from_numpy(frame.ego_to_img).to(device),
-                                        tracks.query, torch.from_numpy(tracks.ref).to(device))
+                                        tracks.query, torch.from_numpy(tracks.ref).to(device), dn_ref, mask)
                 if self.aux_head is not None:
                     aux = self.aux_weight * self.dense_loss(feats[0], frame)
                     total = total + aux
                     aux_sum += float(aux.detach())
             gt_labels = torch.from_numpy(frame.targets.labels).to(device)
             gt_boxes = torch.from_numpy(frame.targets.boxes).to(device)
+            if dn_ref is not None:
+                dn_target = torch.from_numpy(dn.target).to(device)
+                for d in range(out.logits.shape[0]):
+                    cls, box = layer_losses(out.logits[d, n_match:], out.boxes[d, n_match:], dn_target, gt_labels,
+                                            gt_boxes, self.weights)
+                    total = total + self.dn_weight * (cls + box)
+                    dn_sum += float(self.dn_weight * (cls + box).detach())
+                out = DecoderLayers(*(x[:, :n_match] for x in out))
             logits_np = out.logits.detach().float().cpu().numpy()  # [D, N, K]
             boxes_np = out.boxes.detach().float().cpu().numpy()  # [D, N, 10]
             for d in range(len(logits_np)):
@@ -143,12 +171,20 @@ class ClipLoss(nn.Module):
         n = len(clip)
         loss = total / n
         return loss, {"loss": float(loss.detach()), "cls": cls_sum / n, "box": box_sum / n, "aux": aux_sum / n,
-                      "objects": objects / n}
+                      "dn": dn_sum / n, "objects": objects / n}
+
+    def features(self, frame: ClipFrame, device: torch.device) -> list[torch.Tensor]:
+        """The backbone + FPN features of the frame: live, or from the feature cache (frozen backbone)."""
+        if self.feature_cache is None:
+            return self.model.extract_features(torch.from_numpy(frame.images).to(device))
+        feats = [f.to(device) for f in self.feature_cache.features(frame.index, frame.images)]
+        return feats if self.bf16 else [f.float() for f in feats]  # a live step without autocast has float32
 
     def dense_loss(self, feat: torch.Tensor, frame: ClipFrame) -> torch.Tensor:
         """The auxiliary head's loss on feat [V, C, h, w] against this frame's projected box centres."""
+        cfg = self.model.config
         targets = dense_targets(frame.targets.boxes, frame.targets.labels, frame.ego_to_img,
-                                image_hw=frame.images.shape[1:3], feat_hw=tuple(feat.shape[-2:]),
+                                image_hw=(cfg.image_height, cfg.image_width), feat_hw=tuple(feat.shape[-2:]),
                                 num_classes=self.model.config.num_classes)
         return dense_aux_loss(self.aux_head, feat, targets)
 
@@ -297,6 +333,8 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
         raise InputError("<command line>", "--freeze",
                          f"unknown group {unknown[0]!r}, expected {sorted(FREEZE_GROUPS)}")
     model, options, state = _start(out, config, init, options, resume)
+    if options.feature_cache is not None and "backbone" not in options.freeze:
+        raise InputError("<command line>", "--feature-cache", "needs --freeze backbone (cached features are fixed)")
     cfg = model.config
     dataset = ClipDataset(scenes, cfg, options.clip_len)
     dist = setup_distributed()
@@ -309,6 +347,11 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
                 aux_head.load_state_dict(state["aux_head"])
             aux_head.to(dist.device)
         model.to(dist.device)
+        cache = None
+        if options.feature_cache is not None:
+            set_train_mode(model, options.freeze)  # the cache computes what the frozen, eval-mode backbone does
+            cache = FeatureCache(options.feature_cache, model, dataset.frame_keys, autocast=options.bf16)
+            dataset.skip_images = cache.has
         params = set_frozen(model, options.freeze) + (list(aux_head.parameters()) if aux_head is not None else [])
         optimizer = torch.optim.AdamW(params, lr=options.lr, weight_decay=options.weight_decay)
         scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -330,7 +373,8 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
         else:
             torch.manual_seed(options.seed + dist.rank)  # dropout
         clip_loss = ClipLoss(model, matcher=HungarianMatcher(), weights=LossWeights(), p_drop=options.p_drop,
-                             p_fp=options.p_fp, bf16=options.bf16, aux_head=aux_head, aux_weight=options.aux_weight)
+                             p_fp=options.p_fp, bf16=options.bf16, aux_head=aux_head, aux_weight=options.aux_weight,
+                             dn_queries=options.dn_queries, dn_weight=options.dn_weight, feature_cache=cache)
         runner: nn.Module = clip_loss
         if dist.world > 1 or "WORLD_SIZE" in os.environ:
             # find_unused_parameters: a clip without tracks never reaches the LMM or the track embedding.
@@ -363,8 +407,9 @@ def _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, opti
             scheduler.step()
             losses.append(stats["loss"])
             if shown is not None:
+                dn = f" dn {stats['dn']:.3f}" if options.dn_queries else ""
                 shown.update(1, f"step {step + 1} loss {stats['loss']:.3f} (cls {stats['cls']:.3f} "
-                                f"box {stats['box']:.3f}) |g| {grad_norm:.1f}")
+                                f"box {stats['box']:.3f}{dn}) |g| {grad_norm:.1f}")
             if (step + 1) % options.save_every == 0 or step + 1 == options.steps:
                 _save(out, clip_loss, optimizer, scheduler, rng, dist, options, step + 1, stats, data)
             if options.snapshot_every and (step + 1) % options.snapshot_every == 0 and dist.main:

@@ -1,0 +1,133 @@
+"""A disk cache of backbone + FPN features for the stages that keep the backbone fixed (paper Sec. IV-A: clip
+tracking, the STAR-Track fine-tune, the ablation). Each training frame's features are computed once, the first
+time a clip needs them, exactly as a frozen live step computes them (eval mode, the same autocast), and stored
+as their 16-bit bits in one memory-mapped file per FPN level; later steps, and later runs on the same backbone,
+read them instead of decoding six JPEGs and running the backbone.
+
+A cache belongs to one backbone and one list of frames: its fingerprint (the backbone, FPN and normaliser
+tensors, the model config, the scenes and their frame tokens) is written beside it, and a cache made for
+anything else is refused. A frame's flag is set only after its features are written, so a run that stops
+half-way leaves nothing that is read as valid; runs that share a cache write the same bytes. The empty cache
+is made beside its directory and renamed into place, so runs that start together agree on one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from runtime.atomic_io import write_json_atomic
+from runtime.errors import InputError
+
+CACHE_FORMAT = "startrack.feature_cache/1"
+INFO_FILE = "cache.json"
+FEATURE_GROUPS = ("normalizer", "backbone", "fpn")
+DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def backbone_fingerprint(model, frames: list[tuple[str, str]], dtype: str) -> str:
+    """sha256 over the backbone, FPN and normaliser tensors (BatchNorm statistics included), the config, the
+    cached dtype and the (scene, frame token) list: what the cached features depend on."""
+    h = hashlib.sha256()
+    h.update(json.dumps({"config": model.config.to_dict(), "dtype": dtype, "frames": frames}).encode())
+    for group in FEATURE_GROUPS:
+        for name, t in getattr(model, group).state_dict().items():
+            h.update(f"{group}.{name}".encode())
+            h.update(t.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+class FeatureCache:
+    """features(index, images) -> the L feature maps [V, C, h_l, w_l] (dtype) of frame `index` of `frames`."""
+
+    def __init__(self, root: str | Path, model, frames: list[tuple[str, str]], *, dtype: str = "bfloat16",
+                 autocast: bool = True):
+        self.root = Path(root)
+        self.model = model
+        self.dtype = DTYPES[dtype]
+        self.autocast = autocast
+        self.shapes = feature_shapes(model)
+        fingerprint = backbone_fingerprint(model, frames, dtype)
+        info = {"format": CACHE_FORMAT, "fingerprint": fingerprint, "dtype": dtype, "frames": len(frames),
+                "shapes": [list(s) for s in self.shapes]}
+        info_path = self.root / INFO_FILE
+        if not info_path.exists():
+            self._create(info)
+        try:
+            found = json.loads(info_path.read_text())
+        except (OSError, ValueError) as e:
+            raise InputError(info_path, "file", f"unreadable: {e}") from None
+        if not isinstance(found, dict) or found.get("format") != CACHE_FORMAT:
+            raise InputError(info_path, "format", f"expected {CACHE_FORMAT!r}")
+        if found != info:
+            raise InputError(info_path, "fingerprint", "the cache was made for another backbone, config or set of "
+                                                       "frames; use a new --feature-cache directory")
+        self.levels = [np.memmap(self.root / f"level{l}.bin", dtype=np.int16, mode="r+", shape=(len(frames),) + s)
+                       for l, s in enumerate(self.shapes)]
+        self.done = np.memmap(self.root / "done.bin", dtype=np.uint8, mode="r+", shape=(len(frames),))
+        self.hits = self.misses = 0
+
+    def _create(self, info: dict) -> None:
+        """Make the empty cache beside root and rename it into place, so runs that start together share one."""
+        if self.root.exists() and (not self.root.is_dir() or any(self.root.iterdir())):
+            raise InputError(self.root, "--feature-cache", f"exists and holds no {INFO_FILE}")
+        tmp = self.root.with_name(f".{self.root.name}.partial-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for l, shape in enumerate(self.shapes):
+            np.memmap(tmp / f"level{l}.bin", dtype=np.int16, mode="w+", shape=(info["frames"],) + shape).flush()
+        np.memmap(tmp / "done.bin", dtype=np.uint8, mode="w+", shape=(info["frames"],)).flush()
+        write_json_atomic(tmp / INFO_FILE, info, indent=1, field="--feature-cache")
+        try:
+            os.rename(tmp, self.root)  # replaces an empty directory; fails if another run got there first
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not (self.root / INFO_FILE).exists():
+                raise
+
+    def has(self, index: int) -> bool:
+        return bool(self.done[index])
+
+    def features(self, index: int, images: np.ndarray | None) -> list[torch.Tensor]:
+        """The frame's features from the cache; computed from images [V, H, W, 3] uint8 (and stored) if absent."""
+        if self.done[index]:
+            self.hits += 1
+            return [torch.from_numpy(np.array(level[index])).view(self.dtype) for level in self.levels]
+        if images is None:
+            raise ValueError(f"frame {index} is not cached and no images were given")
+        self.misses += 1
+        feats = self.compute(images)
+        for level, f in zip(self.levels, feats):
+            level[index] = f.view(torch.int16).numpy()
+            level.flush()
+        self.done[index] = 1
+        self.done.flush()
+        return feats
+
+    def compute(self, images: np.ndarray) -> list[torch.Tensor]:
+        """What a frozen live step computes: the backbone in eval mode under the same autocast, rounded to dtype."""
+        assert not (self.model.backbone.training or self.model.fpn.training), "the cached backbone must be frozen"
+        device = next(self.model.parameters()).device
+        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.autocast):
+            feats = self.model.extract_features(torch.from_numpy(images).to(device))
+        return [f.to(self.dtype).cpu().contiguous() for f in feats]
+
+
+def feature_shapes(model) -> list[tuple[int, ...]]:
+    """[V, C, h_l, w_l] per FPN level, as the model computes them (one forward of a blank frame)."""
+    cfg = model.config
+    blank = torch.zeros(cfg.num_cams, cfg.image_height, cfg.image_width, 3, dtype=torch.uint8,
+                        device=next(model.parameters()).device)
+    modes = {m: m.training for m in model.modules()}
+    model.eval()
+    with torch.no_grad():
+        shapes = [tuple(f.shape) for f in model.extract_features(blank)]
+    for m, training in modes.items():
+        m.train(training)
+    return shapes
