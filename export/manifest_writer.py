@@ -1,4 +1,5 @@
-"""The manifest (format startrack.artifacts/2) of an export, built from what the written .onnx files declare."""
+"""The manifest (format startrack.artifacts/3) of an export, built from what the written .onnx files declare, with
+each graph's precision and what its int8 graphs were calibrated on."""
 
 from __future__ import annotations
 
@@ -26,17 +27,22 @@ def tensor_specs(values) -> list[dict]:
     return out
 
 
-def graph_entry(path: Path) -> dict:
+def graph_entry(path: Path, precision: str = "fp32") -> dict:
     model = onnx.load(str(path), load_external_data=False)
     return {"file": path.name, "sha256": file_sha256(path),
-            "inputs": tensor_specs(model.graph.input), "outputs": tensor_specs(model.graph.output)}
+            "inputs": tensor_specs(model.graph.input), "outputs": tensor_specs(model.graph.output),
+            "precision": precision}
 
 
 def build_manifest(out_dir: Path, cfg: ModelConfig, thresholds: TrackerThresholds, opset: int, ir_version: int,
-                   checkpoint_sha256: str) -> dict:
+                   checkpoint_sha256: str, precision: dict | None = None, calibration: dict | None = None) -> dict:
+    """precision: graph name -> "fp32" | "int8" (absent: fp32); calibration: CalibrationSet.record() of the
+    int8 graphs, None when all are fp32."""
+    precision = precision or {}
     return {
         "format": MANIFEST_FORMAT,
-        "graphs": {name: graph_entry(Path(out_dir) / f"{name}.onnx") for name in GRAPH_NAMES},
+        "graphs": {name: graph_entry(Path(out_dir) / f"{name}.onnx", precision.get(name, "fp32"))
+                   for name in GRAPH_NAMES},
         "axes": dict(AXES),
         "config": cfg.to_dict(),
         "thresholds": thresholds.to_dict(),
@@ -44,6 +50,7 @@ def build_manifest(out_dir: Path, cfg: ModelConfig, thresholds: TrackerThreshold
         "ir_version": int(ir_version),
         "versions": {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": ort.__version__},
         "checkpoint_sha256": checkpoint_sha256,
+        "calibration": calibration,
     }
 
 

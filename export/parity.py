@@ -1,10 +1,11 @@
-"""Eager torch vs onnxruntime over a scene, two ways:
-stepwise: the eager tracker drives, and every graph call's exact inputs also go to the ONNX graph;
+"""A reference backend vs onnxruntime over a scene, two ways:
+stepwise: the reference tracker drives, and every graph call's exact inputs also go to the ONNX graph;
 independent: both tracker loops run on their own, and the first frame where they part ways is explained.
 
-Difference measures, per output tensor: max_abs = max |onnx - eager|; max_rel = max_abs / max |eager|
-(relative to the largest eager magnitude, so elements near zero do not blow it up). An output passes when
-max_abs <= atol + rtol * max |eager|.
+The reference of an fp32 artifact is the eager torch model; of an int8 artifact, the fp32 ONNX graphs of the
+same checkpoint (Variant). Difference measures, per output tensor: max_abs = max |onnx - reference|; max_rel =
+max_abs / max |reference| (relative to the largest reference magnitude, so elements near zero do not blow it
+up). An output passes when max_abs <= atol + rtol * max |reference|. ("eager" below names the reference.)
 """
 
 from __future__ import annotations
@@ -48,10 +49,49 @@ DEFAULT_TOLERANCES = {
 # Emitted tracks (world frame): metres, metres, radians, m/s, score.
 TRACK_TOLERANCES = {"translation": 1e-2, "size": 1e-2, "yaw": 1e-2, "velocity": 1e-2, "score": 1e-3}
 
+# The int8 variant (int8 backbone, fp32 rest) against the fp32 ONNX graphs of the same checkpoint, with the
+# decoder fed the int8 backbone's own features, so its rows show what int8 does to a frame. Each bound is twice
+# the largest difference measured, rounded up to two digits: the shipped tiny model (artifacts/tiny.pt) calibrated
+# on `synth --seed 4000 --scenes 2 --frames 10` (20 frames), measured on the 40 frames of `synth --seed 4100
+# --scenes 2 --frames 20` (calibration-disjoint, not an evaluation split), onnxruntime 1.32:
+#   feat* max_rel 0.228 | query max_abs 2.69 | ref 0.0430 | logits 1.09 | boxes 3.28 (metres: a box centre)
+# Calibrated on 8 scenes instead (synth --seed 4200 --scenes 8 --frames 4), the same frames measured 0.141 | 1.84
+# | 0.0323 | 1.31 | 3.31, and held-out synth-s2000-000 passed (0.29 | 1.49 | 0.0387 | 0.875 | 3.96); with the
+# 2-scene calibration it failed (0.654 | 2.59 | 0.089 | 2.13 | 9.12). The README asks for 8 scenes or more.
+# lmm and track_embedding are fp32 in both and get the same inputs: they keep the fp32 tolerances.
+INT8_TOLERANCES = {
+    ("backbone", "feat*"): Tolerance(atol=0.0, rtol=0.46),
+    ("decoder", "query"): Tolerance(atol=5.4, rtol=0.0),
+    ("decoder", "ref"): Tolerance(atol=0.086, rtol=0.0),
+    ("decoder", "logits"): Tolerance(atol=2.2, rtol=0.0),
+    ("decoder", "boxes"): Tolerance(atol=6.6, rtol=0.0),
+    ("lmm", "moved_query"): DEFAULT_TOLERANCES[("lmm", "moved_query")],
+    ("track_embedding", "embedded_query"): DEFAULT_TOLERANCES[("track_embedding", "embedded_query")],
+}
 
-def tolerance_for(graph: str, output: str, atol: float | None = None, rtol: float | None = None) -> Tolerance:
+
+@dataclass(frozen=True)
+class Variant:
+    """What an artifact is compared with, and at which tolerances."""
+
+    name: str  # "fp32" | "int8": runtime.manifest.Manifest.variant
+    reference: str  # what the "eager" side of the report is
+    graph_tolerances: dict  # (graph, output) -> Tolerance
+    chain: bool  # the ONNX decoder takes the ONNX backbone's features of the same frame, not the reference's
+    # Whether the emitted tracks (stepwise) and the independent loops are part of the verdict. int8 moves scores
+    # by up to 0.12 (measured above), so it takes some birth/keep decisions and classes differently on most
+    # scenes: its tracks are reported against TRACK_TOLERANCES but judged by AMOTA, not by parity.
+    judge_tracks: bool
+
+
+VARIANTS = {"fp32": Variant("fp32", "eager torch", DEFAULT_TOLERANCES, chain=False, judge_tracks=True),
+            "int8": Variant("int8", "fp32 onnx", INT8_TOLERANCES, chain=True, judge_tracks=False)}
+
+
+def tolerance_for(graph: str, output: str, atol: float | None = None, rtol: float | None = None,
+                  table: dict = DEFAULT_TOLERANCES) -> Tolerance:
     key = (graph, "feat*") if graph == "backbone" else (graph, output)
-    tol = DEFAULT_TOLERANCES[key]
+    tol = table[key]
     return Tolerance(tol.atol if atol is None else atol, tol.rtol if rtol is None else rtol)
 
 
@@ -83,24 +123,32 @@ def call_graph(graphs: Graphs, graph: str, inputs: dict) -> dict:
 
 class GraphComparer:
     """A tracker recorder: sends every eager graph call's inputs to the ONNX graphs too and keeps, per graph
-    and output, the worst difference and per frame the rows; `last_decoder` is the ONNX decoder output."""
+    and output, the worst difference and per frame the rows; `last_decoder` is the ONNX decoder output.
+    With variant.chain the ONNX decoder gets the ONNX backbone's features of the frame instead of the eager ones."""
 
-    def __init__(self, onnx_graphs: Graphs, atol: float | None = None, rtol: float | None = None):
+    def __init__(self, onnx_graphs: Graphs, atol: float | None = None, rtol: float | None = None,
+                 variant: Variant = VARIANTS["fp32"]):
         self.onnx = onnx_graphs
         self.atol, self.rtol = atol, rtol
+        self.variant = variant
         self.frame = 0
         self.rows: list[dict] = []
         self.last_decoder: dict | None = None
+        self._feats: dict | None = None
 
     def __call__(self, graph: str, inputs: dict, outputs: dict) -> None:
+        if graph == "decoder" and self.variant.chain:
+            inputs = {**inputs, **self._feats}
         theirs = call_graph(self.onnx, graph, inputs)
+        if graph == "backbone":
+            self._feats = theirs
         if graph == "decoder":
             self.last_decoder = theirs
         rows_in = {"backbone": None, "decoder": "track_query"}.get(graph, "query")  # the input whose axis 0 is T
         tracks = None if rows_in is None else int(inputs[rows_in].shape[0])
         for name, eager_out in outputs.items():
             max_abs, max_rel, scale = diff_stats(theirs[name], eager_out)
-            tol = tolerance_for(graph, name, self.atol, self.rtol)
+            tol = tolerance_for(graph, name, self.atol, self.rtol, self.variant.graph_tolerances)
             self.rows.append({"frame": self.frame, "graph": graph, "output": name, "tracks": tracks,
                               "max_abs": max_abs, "max_rel": max_rel, "scale": scale,
                               "ok": tol.allows(max_abs, scale)})
@@ -110,7 +158,7 @@ class GraphComparer:
         out = {}
         for r in self.rows:
             key = (r["graph"], r["output"])
-            tol = tolerance_for(*key, self.atol, self.rtol)
+            tol = tolerance_for(*key, self.atol, self.rtol, self.variant.graph_tolerances)
             s = out.setdefault(key, {"graph": key[0], "output": key[1], "calls": 0, "max_abs": 0.0, "max_rel": 0.0,
                                      "worst_frame": r["frame"], "atol": tol.atol, "rtol": tol.rtol, "ok": True})
             s["calls"] += 1
@@ -134,8 +182,8 @@ def _field_diffs(x: dict, y: dict) -> dict:
     return out
 
 
-def compare_boxes(eager: list[dict], onnx: list[dict]) -> list[str]:
-    """Problems between two frames of emitted boxes (same ids, class, and numbers within TRACK_TOLERANCES)."""
+def compare_boxes(eager: list[dict], onnx: list[dict], tolerances: dict = TRACK_TOLERANCES) -> list[str]:
+    """Problems between two frames of emitted boxes (same ids, class, and numbers within `tolerances`)."""
     a, b = {x["tracking_id"]: x for x in eager}, {x["tracking_id"]: x for x in onnx}
     problems = []
     if set(a) != set(b):
@@ -145,8 +193,8 @@ def compare_boxes(eager: list[dict], onnx: list[dict]) -> list[str]:
         if a[tid]["tracking_name"] != b[tid]["tracking_name"]:
             problems.append(f"track {tid} class eager {a[tid]['tracking_name']} vs onnx {b[tid]['tracking_name']}")
         for k, d in _field_diffs(a[tid], b[tid]).items():
-            if d > TRACK_TOLERANCES[k]:
-                problems.append(f"track {tid} {k} differs by {d:.3g} (tolerance {TRACK_TOLERANCES[k]:g})")
+            if d > tolerances[k]:
+                problems.append(f"track {tid} {k} differs by {d:.3g} (tolerance {tolerances[k]:g})")
     return problems
 
 
@@ -188,10 +236,10 @@ def threshold_flips(track_ids: np.ndarray, eager_logits: np.ndarray, onnx_logits
 
 
 def stepwise(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: TrackerThresholds, atol=None, rtol=None,
-             frames=None) -> dict:
+             frames=None, variant: Variant = VARIANTS["fp32"]) -> dict:
     """The eager tracker drives; each graph call is repeated on onnx with the same inputs, and the frame's
     emission is also computed from the onnx decoder output on the same track state."""
-    comparer = GraphComparer(onnx, atol, rtol)
+    comparer = GraphComparer(onnx, atol, rtol, variant)
     tracker = Tracker(eager, thresholds, recorder=comparer)
     q = int(eager.config["num_queries"])
     per_frame = []
@@ -214,8 +262,9 @@ def stepwise(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: TrackerThres
         per_frame.append({"frame": i, "token": frame.token, "tracks_in": int(len(track_ids)),
                           "emitted": len(eager_boxes), "ids": sorted((b["tracking_id"] for b in eager_boxes), key=int),
                           "box_max_diff": max_box_diffs(eager_boxes, onnx_boxes), "problems": problems})
+    tracks_ok = not any(f["problems"] for f in per_frame) or not variant.judge_tracks
     return {"graphs": comparer.summary(), "calls": comparer.rows, "frames": per_frame,
-            "ok": all(s["ok"] for s in comparer.summary()) and not any(f["problems"] for f in per_frame)}
+            "ok": all(s["ok"] for s in comparer.summary()) and tracks_ok}
 
 
 class _ScoreRecorder:
@@ -266,10 +315,12 @@ def independent(eager_run: list[dict], onnx_run: list[dict], num_queries: int, t
 
 
 def parity_report(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: TrackerThresholds,
-                  atol: float | None = None, rtol: float | None = None, progress=None) -> dict:
-    """Both comparisons over the whole scene -> the JSON-ready report ("ok" is the verdict)."""
+                  atol: float | None = None, rtol: float | None = None, progress=None,
+                  variant: Variant = VARIANTS["fp32"]) -> dict:
+    """Both comparisons over the whole scene -> the JSON-ready report ("ok" is the verdict); `eager` is the
+    variant's reference (the eager model for fp32, the fp32 ONNX graphs for int8)."""
     frames = scene.frames if progress is None else progress(scene.frames, "stepwise")
-    step = stepwise(eager, onnx, scene, thresholds, atol, rtol, frames)
+    step = stepwise(eager, onnx, scene, thresholds, atol, rtol, frames, variant)
     q = int(eager.config["num_queries"])
     frames = scene.frames if progress is None else progress(scene.frames, "eager loop")
     eager_run = run_loop(eager, scene, thresholds, frames)
@@ -277,10 +328,12 @@ def parity_report(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: Tracker
     onnx_run = run_loop(onnx, scene, thresholds, frames)
     ind = independent(eager_run, onnx_run, q, thresholds)
     return {"format": PARITY_FORMAT, "scene": scene.name, "frames": len(scene.frames),
+            "variant": variant.name, "reference": variant.reference, "chained_decoder": variant.chain,
+            "tracks_judged": variant.judge_tracks,
             "thresholds": thresholds.to_dict(), "measure": "max_abs = max|onnx - eager|; max_rel = max_abs / "
-            "max|eager|; ok when max_abs <= atol + rtol * max|eager|",
+            "max|eager|; ok when max_abs <= atol + rtol * max|eager| (eager: the reference)",
             "track_tolerances": dict(TRACK_TOLERANCES),
-            "stepwise": step, "independent": ind, "ok": bool(step["ok"] and ind["ok"])}
+            "stepwise": step, "independent": ind, "ok": bool(step["ok"] and (ind["ok"] or not variant.judge_tracks))}
 
 
 def format_table(summary: list[dict]) -> str:

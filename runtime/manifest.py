@@ -1,5 +1,6 @@
-"""The artifacts manifest (format startrack.artifacts/2, and /1 still read): reading it and verifying every claim
-it makes (graph files, hashes, config, thresholds, and the names/dtypes/shapes of each onnxruntime session).
+"""The artifacts manifest (format startrack.artifacts/3, and /1 and /2 still read): reading it and verifying every
+claim it makes (graph files, hashes, config, thresholds, each graph's precision and the int8 calibration, and the
+names/dtypes/shapes of each onnxruntime session).
 
 Everything here is numpy + onnxruntime + json so a deployment can verify artifacts without torch or onnx.
 """
@@ -25,11 +26,18 @@ from runtime.graphs import (BACKBONE_INPUTS, DECODER_EXTRA_INPUTS, DECODER_OUTPU
 from runtime.model_config import BOX_CODE_SIZE, ModelConfig
 from runtime.tracker import TrackerThresholds
 
-MANIFEST_FORMAT = "startrack.artifacts/2"  # what export writes: /1 + thresholds.max_tracks
-MANIFEST_FORMATS = ("startrack.artifacts/1", MANIFEST_FORMAT)  # what the runtime reads
+FORMAT_1, FORMAT_2, FORMAT_3 = "startrack.artifacts/1", "startrack.artifacts/2", "startrack.artifacts/3"
+# what export writes: /2 + each graph's precision and the calibration of the int8 ones (/2: /1 + max_tracks)
+MANIFEST_FORMAT = FORMAT_3
+MANIFEST_FORMATS = (FORMAT_1, FORMAT_2, FORMAT_3)  # what the runtime reads
 # The lifecycle fields each format states; /1 had no table size, and reads as TrackerThresholds' default.
-THRESHOLD_FIELDS = {"startrack.artifacts/1": ("birth", "keep", "max_misses"),
-                    MANIFEST_FORMAT: ("birth", "keep", "max_misses", "max_tracks")}
+THRESHOLD_FIELDS = {FORMAT_1: ("birth", "keep", "max_misses"),
+                    FORMAT_2: ("birth", "keep", "max_misses", "max_tracks"),
+                    FORMAT_3: ("birth", "keep", "max_misses", "max_tracks")}
+# Numeric precision of a graph's weights and activations; /1 and /2 graphs are all fp32, uncalibrated.
+PRECISIONS = ("fp32", "int8")
+CALIBRATION_METHODS = ("minmax",)  # onnxruntime.quantization's CalibrationMethod.MinMax
+MAX_CALIBRATION_SCENES = 10000
 MANIFEST_FILE = "manifest.json"
 TRACK_AXIS = "T"  # number of tracks, dynamic in every graph that sees tracks
 ROWS_AXIS = "N"  # decoder rows, N = Q + T
@@ -42,6 +50,10 @@ _ORT_DTYPES = {"tensor(float)": "float32", "tensor(uint8)": "uint8", "tensor(int
                "tensor(bool)": "bool"}
 _TOP_KEYS = ("format", "graphs", "axes", "config", "thresholds", "opset", "ir_version", "versions",
              "checkpoint_sha256")
+_TOP_KEYS_3 = _TOP_KEYS + ("calibration",)
+_GRAPH_KEYS = ("file", "sha256", "inputs", "outputs")
+_GRAPH_KEYS_3 = _GRAPH_KEYS + ("precision",)
+_CALIBRATION_KEYS = ("scenes", "frames", "method", "sha256")
 MAX_FPN_LEVELS = 16  # the decoder's inputs are listed per level; far beyond any FPN
 GRAPH_MAX_BYTES = (1 << 31) - 1  # protobuf's limit: a larger graph would need external data, which is refused
 # onnxruntime's own error types (pybind classes with no common base beside Exception)
@@ -65,10 +77,11 @@ class GraphSpec:
     sha256: str
     inputs: tuple  # (TensorSpec, ...) in graph order
     outputs: tuple
+    precision: str = "fp32"  # one of PRECISIONS
 
     def to_dict(self) -> dict:
         return {"file": self.file, "sha256": self.sha256, "inputs": [t.to_dict() for t in self.inputs],
-                "outputs": [t.to_dict() for t in self.outputs]}
+                "outputs": [t.to_dict() for t in self.outputs], "precision": self.precision}
 
 
 @dataclass(frozen=True)
@@ -87,6 +100,18 @@ class Manifest:
     checkpoint_sha256: str
     provider: str
     sessions: dict = field(default_factory=dict, repr=False)  # name -> ort.InferenceSession
+    # what the int8 graphs were calibrated on: {scenes, frames, method, sha256}; None when every graph is fp32
+    calibration: dict | None = None
+
+    @property
+    def precision(self) -> dict:
+        """graph name -> "fp32" | "int8"."""
+        return {g: spec.precision for g, spec in self.graphs.items()}
+
+    @property
+    def variant(self) -> str:
+        """"int8" when any graph is int8 (parity then compares against fp32 ONNX graphs), else "fp32"."""
+        return "int8" if "int8" in self.precision.values() else "fp32"
 
 
 def graph_names_io(levels: int) -> dict:
@@ -153,8 +178,9 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
     fmt = m.get(data, "format")
     if fmt not in MANIFEST_FORMATS:
         m.fail("format", f"unknown format {fmt!r:.60}, expected one of {list(MANIFEST_FORMATS)}")
-    m.no_extra(data, set(_TOP_KEYS), "")
-    for key in _TOP_KEYS:
+    top_keys = _TOP_KEYS_3 if fmt == FORMAT_3 else _TOP_KEYS
+    m.no_extra(data, set(top_keys), "")
+    for key in top_keys:
         m.get(data, key)
     cfg = _read_config(m, data["config"])
     thresholds = _read_thresholds(m, data["thresholds"], fmt)
@@ -173,8 +199,9 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
     if missing:
         m.fail(f"graphs.{missing[0]}", "missing")
     m.no_extra(graphs_raw, set(GRAPH_NAMES), "graphs")
-    graphs = {g: _read_graph(m, g, graphs_raw[g], cfg) for g in GRAPH_NAMES}
+    graphs = {g: _read_graph(m, g, graphs_raw[g], cfg, fmt) for g in GRAPH_NAMES}
     _check_feature_shapes(m, graphs, cfg.fpn_levels)
+    calibration = _read_calibration(m, data["calibration"], graphs) if fmt == FORMAT_3 else None
 
     sessions = {}
     for g in GRAPH_NAMES:
@@ -182,7 +209,7 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
         sessions[g] = _open_session(file, _read_graph_file(file, graphs[g]), providers, threads)
         _check_session(file, graphs[g], sessions[g], providers[0])
     return Manifest(root, fmt, graphs, cfg.to_dict(), cfg, thresholds, opset, ir_version, dict(versions),
-                    checkpoint_sha256, provider, sessions)
+                    checkpoint_sha256, provider, sessions, calibration)
 
 
 def _read_config(m: Fields, raw) -> ModelConfig:
@@ -247,17 +274,22 @@ def _read_tensors(m: Fields, raw, where: str, names: tuple) -> tuple:
     return tuple(out)
 
 
-def _read_graph(m: Fields, g: str, raw, cfg: ModelConfig) -> GraphSpec:
+def _read_graph(m: Fields, g: str, raw, cfg: ModelConfig, fmt: str) -> GraphSpec:
     where = f"graphs.{g}"
     m.mapping(raw, where)
-    m.no_extra(raw, {"file", "sha256", "inputs", "outputs"}, where)
+    m.no_extra(raw, set(_GRAPH_KEYS_3 if fmt == FORMAT_3 else _GRAPH_KEYS), where)
+    precision = "fp32"
+    if fmt == FORMAT_3:
+        precision = m.string(m.get(raw, "precision", where), f"{where}.precision")
+        if precision not in PRECISIONS:
+            m.fail(f"{where}.precision", f"unknown precision {precision!r:.40}, expected one of {list(PRECISIONS)}")
     file = m.string(m.get(raw, "file", where), f"{where}.file")
     if Path(file).name != file or file in (".", ".."):
         m.fail(f"{where}.file", f"{file!r} must be a plain file name inside the artifacts directory")
     sha = m.sha(m.get(raw, "sha256", where), f"{where}.sha256")
     in_names, out_names = graph_names_io(cfg.fpn_levels)[g]
     spec = GraphSpec(g, file, sha, _read_tensors(m, m.get(raw, "inputs", where), f"{where}.inputs", in_names),
-                     _read_tensors(m, m.get(raw, "outputs", where), f"{where}.outputs", out_names))
+                     _read_tensors(m, m.get(raw, "outputs", where), f"{where}.outputs", out_names), precision)
     expected = expected_shapes(cfg)
     for kind, tensors in (("inputs", spec.inputs), ("outputs", spec.outputs)):
         for i, t in enumerate(tensors):
@@ -270,6 +302,37 @@ def _read_graph(m: Fields, g: str, raw, cfg: ModelConfig) -> GraphSpec:
             if any(e is None and not isinstance(d, int) for d, e in zip(t.shape, shape)):
                 m.fail(f"{w}.shape", f"{_fmt(t.shape)}: feature map sizes must be fixed numbers")
     return spec
+
+
+def _read_calibration(m: Fields, raw, graphs: dict) -> dict | None:
+    """/3's `calibration`: null when every graph is fp32; what the int8 graphs were calibrated on otherwise
+    (scene names, frame count, method, and the sha256 of the calibration data)."""
+    quantized = [g for g, spec in graphs.items() if spec.precision == "int8"]
+    if raw is None:
+        if quantized:
+            m.fail("calibration", f"null, but graphs.{quantized[0]}.precision is int8: an int8 graph states "
+                                  "what it was calibrated on")
+        return None
+    m.mapping(raw, "calibration")
+    if not quantized:
+        m.fail("calibration", "given, but every graph is fp32: expected null")
+    m.no_extra(raw, set(_CALIBRATION_KEYS), "calibration")
+    for key in _CALIBRATION_KEYS:
+        m.get(raw, key, "calibration")
+    scenes = raw["scenes"]
+    if not (isinstance(scenes, list) and 1 <= len(scenes) <= MAX_CALIBRATION_SCENES):
+        m.fail("calibration.scenes", f"expected a list of 1 to {MAX_CALIBRATION_SCENES} scene names")
+    for i, name in enumerate(scenes):
+        m.string(name, f"calibration.scenes[{i}]")
+        if name in scenes[:i]:
+            m.fail(f"calibration.scenes[{i}]", f"scene {printable(name)[:60]} is listed twice")
+    # every recorded scene gave at least one calibration frame
+    frames = m.integer(raw["frames"], "calibration.frames", minimum=len(scenes))
+    method = m.string(raw["method"], "calibration.method")
+    if method not in CALIBRATION_METHODS:
+        m.fail("calibration.method", f"unknown method {method!r:.40}, expected one of {list(CALIBRATION_METHODS)}")
+    return {"scenes": list(scenes), "frames": frames, "method": method,
+            "sha256": m.sha(raw["sha256"], "calibration.sha256")}
 
 
 def _read_graph_file(path: Path, spec: GraphSpec) -> bytes:

@@ -3,13 +3,26 @@ images (uint8; normalisation is inside the backbone graph) and the matching ego_
 
 from __future__ import annotations
 
+import functools
+import os
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
 
 from runtime.errors import InputError
+from runtime.fields import read_regular_file
 from runtime.geometry import invert_transform
+from runtime.image_header import captured_stderr
 from runtime.model_config import CAMERA_NAMES
-from runtime.scene import Camera, Frame, Scene, load_image
+from runtime.scene import IMREAD_FLAGS, Camera, Frame, Scene, check_image_header, load_image
+
+# The V images of a frame are decoded and resized at once in this many threads (OpenCV releases the GIL).
+DECODE_THREADS = max(1, min(len(CAMERA_NAMES), os.cpu_count() or 1))
+_pools: dict[int, ThreadPoolExecutor] = {}  # by thread count, made on first use
+_pools_lock = threading.Lock()
 
 
 def camera_order(scene: Scene) -> list[str]:
@@ -45,14 +58,76 @@ def resize_image(image: np.ndarray, new_width: int, new_height: int) -> np.ndarr
     return cv2.resize(image, (new_width, new_height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
-def preprocess_frame(scene: Scene, frame: Frame, config: dict) -> tuple[np.ndarray, np.ndarray]:
-    """-> images uint8 [V, H, W, 3] RGB at (config image_height, image_width), ego_to_img float32 [V, 4, 4]."""
+def model_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A decoded BGR camera image -> the model's input image, RGB uint8 [height, width, 3]."""
+    return cv2.cvtColor(resize_image(image, width, height), cv2.COLOR_BGR2RGB)
+
+
+def preprocess_frame(scene: Scene, frame: Frame, config: dict,
+                     threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """-> images uint8 [V, H, W, 3] RGB at (config image_height, image_width), ego_to_img float32 [V, 4, 4].
+    The images are decoded in `threads` threads (default DECODE_THREADS); 1 decodes them one after another.
+    The bytes are the same either way."""
     cams = camera_order(scene)
     if len(cams) != config["num_cams"]:
         raise InputError(scene.root / "scene.json", "cameras",
                          f"the model expects {config['num_cams']} cameras, the scene has {len(cams)}")
     width, height = config["image_width"], config["image_height"]
-    images = np.stack([cv2.cvtColor(resize_image(load_image(scene, frame, cam), width, height), cv2.COLOR_BGR2RGB)
-                       for cam in cams])  # [V, H, W, 3]
+    threads = DECODE_THREADS if threads is None else threads
+    if threads > 1 and len(cams) > 1:
+        images = _parallel_images(scene, frame, cams, width, height, min(threads, len(cams)))
+    else:
+        images = [model_image(load_image(scene, frame, cam), width, height) for cam in cams]
     projections = np.stack([ego_to_img(scene.cameras[cam], width, height) for cam in cams])  # [V, 4, 4]
-    return images, projections.astype(np.float32)
+    return np.stack(images), projections.astype(np.float32)  # [V, H, W, 3], [V, 4, 4]
+
+
+def _parallel_images(scene: Scene, frame: Frame, cams: list[str], width: int, height: int,
+                     threads: int) -> list[np.ndarray]:
+    """load_image + model_image for every camera at once. fd 2 belongs to the process, so one stderr capture
+    covers the whole batch (one per thread would cross). Any refusal, or any line on stderr meanwhile, sends the
+    frame through load_image one image at a time, which raises its usual one-line error; when that finds
+    nothing wrong, the captured lines were not a refusal (another thread's, or a decoder's warning) and are
+    written back to stderr. One frame at a time per process (track_scene prepares them in one thread)."""
+    decode = functools.partial(_decode_unchecked, scene, frame, width=width, height=height)
+    with captured_stderr() as messages:
+        try:
+            images = list(_decode_pool(threads).map(decode, cams))
+        except InputError:
+            images = None
+    if images is not None and not any(img is None for img in images) and not messages.text():
+        return images
+    images = [model_image(load_image(scene, frame, cam), width, height) for cam in cams]
+    if messages.text():
+        sys.stderr.write(messages.text())
+    return images
+
+
+def _decode_unchecked(scene: Scene, frame: Frame, cam: str, width: int, height: int) -> np.ndarray | None:
+    """load_image's steps without its stderr capture (the caller holds one): the header is checked before
+    decoding; None where the decoder fails or disagrees with the header."""
+    path, c = scene.image_path(frame, cam), scene.cameras[cam]
+    field = scene.image_field(frame, cam)
+    data = read_regular_file(path, field)
+    check_image_header(path, field, lambda offset, n: data[offset:offset + n], c)
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), IMREAD_FLAGS)
+    if img is None or img.shape[:2] != (c.height, c.width):
+        return None
+    return model_image(img, width, height)
+
+
+def _decode_pool(threads: int) -> ThreadPoolExecutor:
+    with _pools_lock:
+        if threads not in _pools:
+            _pools[threads] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="decode")
+        return _pools[threads]
+
+
+def _forget_pools() -> None:
+    """In a forked child: the parent's pool threads are not there, so the child makes its own."""
+    global _pools_lock
+    _pools.clear()
+    _pools_lock = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pools)

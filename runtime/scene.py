@@ -28,7 +28,7 @@ MAX_IMAGE_PIXELS = 40_000_000
 MAX_PATH_BYTES = 4095  # PATH_MAX less its NUL; each name at most 255 bytes (NAME_MAX)
 # The stored pixel grid is what the intrinsics describe, and what the header declares: an EXIF rotation
 # would make the decoded size differ from both.
-_IMREAD_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+IMREAD_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 
 
 @dataclass(frozen=True)
@@ -151,12 +151,12 @@ def _check_image_file(path: Path, field: str, camera: Camera) -> None:
             fh.seek(offset)
             return fh.read(n)
         try:
-            _check_header(path, field, read, camera)
+            check_image_header(path, field, read, camera)
         except OSError as e:
             raise InputError(path, field, f"cannot read image: {e.strerror}") from None
 
 
-def _check_header(path: Path, field: str, read, camera: Camera) -> str:
+def check_image_header(path: Path, field: str, read, camera: Camera) -> str:
     """-> "JPEG" or "PNG"; refuses another format, a corrupt header, or a size other than the declared one."""
     try:
         kind, width, height = image_header(read)
@@ -250,10 +250,10 @@ def load_image(scene: Scene, frame: Frame, cam: str) -> np.ndarray:
     field = scene.image_field(frame, cam)
     c = scene.cameras[cam]
     data = read_regular_file(path, field)
-    kind = _check_header(path, field, lambda offset, n: data[offset:offset + n], c)
+    kind = check_image_header(path, field, lambda offset, n: data[offset:offset + n], c)
     # libpng and libjpeg print their own complaints on stderr; they belong in our one line instead.
     with captured_stderr() as messages:
-        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _IMREAD_FLAGS)
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), IMREAD_FLAGS)
     lines = [printable(line.strip())[:200] for line in messages.text().splitlines() if line.strip()]
     # libpng's and libjpeg's own words rather than OpenCV's "[ WARN:0@...]" around them
     complaint = next((line for line in lines if not line.startswith("[")), lines[0] if lines else "")

@@ -1,27 +1,47 @@
-"""Run a fresh Tracker over every frame of a scene: the one loop shared by `startrack track` and `startrack infer`."""
+"""Run a fresh Tracker over every frame of a scene: the one loop shared by `startrack track` and `startrack infer`.
+
+Frame t+1 is read and preprocessed in a background thread while the graphs run frame t (prefetch)."""
 
 from __future__ import annotations
 
 import contextlib
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 
-
-from runtime.progress import progressbar
 from runtime.graphs import Graphs
 from runtime.preprocess import preprocess_frame
-from runtime.scene import Scene
+from runtime.progress import progressbar
+from runtime.scene import Frame, Scene
 from runtime.tracker import Recorder, Tracker, TrackerThresholds
 
 
 def track_scene(graphs: Graphs, scene: Scene, thresholds: TrackerThresholds = TrackerThresholds(),
-                progress: bool = True, recorder: Recorder | None = None) -> dict[str, list[dict]]:
-    """-> {frame token: [submission box dict]} for every frame of the scene, in frame order."""
+                progress: bool = True, recorder: Recorder | None = None,
+                prefetch: bool = True) -> dict[str, list[dict]]:
+    """-> {frame token: [submission box dict]} for every frame of the scene, in frame order.
+
+    With prefetch, the next frame's images are decoded while this frame is tracked. The results are the same
+    either way, and a bad image still stops the loop at its own frame's turn, with the same error: the
+    background thread's exception is raised when the loop takes that frame."""
     tracker = Tracker(graphs, thresholds, recorder=recorder)
     results = {}
-    bar = (progressbar(scene.frames, label=f"tracking {scene.name}") if progress
-           else contextlib.nullcontext(scene.frames))
-    with bar as frames:
-        for frame in frames:
-            images, ego_to_img = preprocess_frame(scene, frame, graphs.config)
+    frames = scene.frames
+    bar = (progressbar(length=len(frames), label=f"tracking {scene.name}") if progress
+           else contextlib.nullcontext(None))
+
+    def prepare(frame: Frame):
+        return preprocess_frame(scene, frame, graphs.config)
+
+    with bar as shown, (ThreadPoolExecutor(1, thread_name_prefix="prefetch") if prefetch
+                        else contextlib.nullcontext(None)) as pool:
+        upcoming: Future | None = pool.submit(prepare, frames[0]) if pool else None
+        for i, frame in enumerate(frames):
+            images, ego_to_img = upcoming.result() if pool else prepare(frame)
+            if pool and i + 1 < len(frames):
+                upcoming = pool.submit(prepare, frames[i + 1])
             results[frame.token] = tracker.step(images, ego_to_img, frame.ego_to_world, frame.timestamp_us,
                                                 sample_token=frame.token)
+            if shown is not None:
+                if pool:
+                    wait([upcoming])  # the bar writes to stderr, which a decoding frame holds captured
+                shown.update(1)
     return results

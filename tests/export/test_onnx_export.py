@@ -38,7 +38,8 @@ def spec(name, dtype, shape):
 def test_manifest_describes_every_graph(exported):
     ckpt, artifacts, m = exported
     c, v = TINY.embed_dims, TINY.num_cams
-    assert m["format"] == "startrack.artifacts/2"
+    assert m["format"] == "startrack.artifacts/3"
+    assert m["calibration"] is None  # fp32: nothing calibrated
     assert list(m["graphs"]) == ["backbone", "decoder", "lmm", "track_embedding"]
     feats = [spec("feat0", "float32", [v, c, 12, 22]), spec("feat1", "float32", [v, c, 6, 11]),
              spec("feat2", "float32", [v, c, 3, 6])]
@@ -56,6 +57,7 @@ def test_manifest_describes_every_graph(exported):
     assert m["graphs"]["track_embedding"]["outputs"] == [spec("embedded_query", "float32", ["T", c])]
     for name, g in m["graphs"].items():
         assert g["file"] == f"{name}.onnx"
+        assert g["precision"] == "fp32"
         assert g["sha256"] == file_sha256(artifacts / g["file"])
     assert m["config"] == TINY.to_dict()
     assert m["thresholds"] == TrackerThresholds().to_dict()

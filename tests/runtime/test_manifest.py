@@ -57,6 +57,17 @@ def edit_manifest(artifacts, change):
     path.write_text(json.dumps(m))
 
 
+def as_format(m: dict, fmt: str) -> dict:
+    """An export's manifest (format /3) rewritten as an older format: /1 and /2 have no precision and no
+    calibration (and /1 no max_tracks, which the caller removes)."""
+    m["format"] = fmt
+    if fmt != "startrack.artifacts/3":
+        m.pop("calibration")
+        for g in m["graphs"].values():
+            g.pop("precision")
+    return m
+
+
 def refused(artifacts) -> InputError:
     with pytest.raises(InputError) as e:
         read_manifest(artifacts)
@@ -126,23 +137,24 @@ def test_a_missing_graph_file_is_refused(artifacts):
 
 
 def test_an_unknown_format_version_is_refused(artifacts):
-    edit_manifest(artifacts, lambda m: m.update(format="startrack.artifacts/3"))
+    edit_manifest(artifacts, lambda m: m.update(format="startrack.artifacts/4"))
     e = refused(artifacts)
     assert (e.file, e.field) == (str(artifacts / "manifest.json"), "format")
-    assert e.problem == ("unknown format 'startrack.artifacts/3', expected one of "
-                         "['startrack.artifacts/1', 'startrack.artifacts/2']")
+    assert e.problem == ("unknown format 'startrack.artifacts/4', expected one of "
+                         "['startrack.artifacts/1', 'startrack.artifacts/2', 'startrack.artifacts/3']")
 
 
-def test_format_2_states_the_track_table_size(artifacts):
-    edit_manifest(artifacts, lambda m: m["thresholds"].update(max_tracks=7))
+@pytest.mark.parametrize("fmt", ["startrack.artifacts/2", "startrack.artifacts/3"])
+def test_formats_2_and_3_state_the_track_table_size(artifacts, fmt):
+    edit_manifest(artifacts, lambda m: as_format(m, fmt)["thresholds"].update(max_tracks=7))
     m = read_manifest(artifacts)
-    assert m.format == "startrack.artifacts/2"
+    assert m.format == fmt
     assert m.thresholds == TrackerThresholds(max_tracks=7)
 
 
 def test_a_format_1_manifest_is_still_read_with_the_default_table_size(artifacts):
     def to_format_1(m):
-        m["format"] = "startrack.artifacts/1"
+        as_format(m, "startrack.artifacts/1")
         del m["thresholds"]["max_tracks"]
 
     edit_manifest(artifacts, to_format_1)
@@ -161,9 +173,10 @@ def test_a_format_1_manifest_is_still_read_with_the_default_table_size(artifacts
     ("startrack.artifacts/2", {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 0},
      "thresholds.max_tracks", "expected an integer from 1 to 100000, got 0"),
     ("startrack.artifacts/1", {"birth": 0.4, "keep": 0.35}, "thresholds.max_misses", "missing"),
+    ("startrack.artifacts/3", {"birth": 0.4, "keep": 0.35, "max_misses": 5}, "thresholds.max_tracks", "missing"),
 ])
 def test_thresholds_must_state_every_field_of_their_format(artifacts, fmt, thresholds, field, problem):
-    edit_manifest(artifacts, lambda m: m.update(format=fmt, thresholds=thresholds))
+    edit_manifest(artifacts, lambda m: as_format(m, fmt).update(thresholds=thresholds))
     e = refused(artifacts)
     assert (e.file, e.field, e.problem) == (str(artifacts / "manifest.json"), field, problem)
 
