@@ -10,7 +10,8 @@
 #            scratch, with the dense auxiliary loss when AUX_WEIGHT > 0 (training only; not in any graph).
 #   stage 1  continued: --resume to STAGE1_RESUME_STEPS (the cosine schedule restarts from the saved state).
 #   stage 1b a second single-frame schedule from the stage-1 weights (a fresh optimiser and warmup), with
-#            DN_QUERIES denoising queries a frame (DN-DETR; training only, not in any graph) when > 0.
+#            DN_QUERIES denoising queries a frame (DN-DETR; training only, not in any graph) when > 0;
+#            then --resume to STAGE1B_RESUME_STEPS (a warm restart of its cosine schedule).
 #   choose   birth/keep: the pair with the best AMOTA on the validation split (never the held-out one).
 #   stage 2  LMM pretraining (paper Sec. IV-A) on the tracks of the stage-1 model without LMM.
 #   stage 3  STAR-Track: 3-frame clips with the backbone + FPN fixed (paper), LMM and track embedding learning,
@@ -31,6 +32,7 @@ STAGE1_STEPS=${STAGE1_STEPS:-8000}
 STAGE1_LR=${STAGE1_LR:-3e-4}
 STAGE1_RESUME_STEPS=${STAGE1_RESUME_STEPS:-12000}
 STAGE1B_STEPS=${STAGE1B_STEPS:-6000}
+STAGE1B_RESUME_STEPS=${STAGE1B_RESUME_STEPS:-10000}
 STAGE1B_LR=${STAGE1B_LR:-2e-4}
 DN_QUERIES=${DN_QUERIES:-100}
 AUX_WEIGHT=${AUX_WEIGHT:-1.0}
@@ -85,6 +87,7 @@ train_stage "$WORK/stage1.pt" "$STAGE1_STEPS" --config tiny --clip-len 1 --lr "$
 [ "$STAGE1_RESUME_STEPS" -gt "$STAGE1_STEPS" ] && train_stage "$WORK/stage1.pt" "$STAGE1_RESUME_STEPS"
 train_stage "$WORK/stage1b.pt" "$STAGE1B_STEPS" --init "$WORK/stage1.pt" --clip-len 1 --lr "$STAGE1B_LR" \
   --aux-weight "$AUX_WEIGHT" --dn-queries "$DN_QUERIES" --snapshot-every 2000 --save-every 250
+[ "$STAGE1B_RESUME_STEPS" -gt "$STAGE1B_STEPS" ] && train_stage "$WORK/stage1b.pt" "$STAGE1B_RESUME_STEPS"
 S1="$WORK/stage1b.pt"
 
 # Thresholds: the grid on the validation split, best AMOTA wins (ties: the higher birth).
