@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from flops import graph_flops, matmul_peak, torch_matmul_peak  # noqa: E402
+from flops import graph_flops, matmul_peak, repeat_seconds, torch_matmul_peak  # noqa: E402
 from runtime import preprocess  # noqa: E402
 from runtime.preprocess import preprocess_frame  # noqa: E402
 from runtime.scene import read_scene  # noqa: E402
@@ -153,12 +153,7 @@ def time_decoder(graphs, images, ego_to_img, repeats: int) -> dict[int, float]:
         query = rng.standard_normal((t, channels)).astype(np.float32)
         ref = rng.random((t, 3)).astype(np.float32)
         graphs.decoder(feats, ego_to_img, query, ref)  # warm-up at this T
-        seconds = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            graphs.decoder(feats, ego_to_img, query, ref)
-            seconds.append(time.perf_counter() - start)
-        out[t] = median_ms(seconds)
+        out[t] = median_ms(repeat_seconds(lambda: graphs.decoder(feats, ego_to_img, query, ref), repeats))
     return out
 
 
@@ -352,8 +347,9 @@ def report_preset(name: str, size, n_frames: int, threads: int, int8_dir: str | 
                    "peak_torch_gflops": peak_torch / 1e9, "of_peak": achieved / peak}
     r["end_to_end"] = {}
     runs = [("prefetch_on", threads, True, None), ("prefetch_off", threads, False, None),
-            ("prefetch_on_serial_decode", threads, True, 1), ("prefetch_off_serial_decode", threads, False, 1)] + ([("prefetch_on_1_thread", 1, True, None)]
-                                                                 if threads != 1 else [])
+            ("prefetch_on_serial_decode", threads, True, 1), ("prefetch_off_serial_decode", threads, False, 1)]
+    if threads != 1:
+        runs.append(("prefetch_on_1_thread", 1, True, None))
     graphs_of = dict(ort)
     if isinstance(r["int8"], dict):  # the int8 variant end to end as well
         runs.append(("int8_prefetch_on", "int8", True, None))

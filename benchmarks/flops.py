@@ -7,7 +7,6 @@ percent of a ResNet + FPN). Shapes come from onnx shape inference, so the graph 
 from __future__ import annotations
 
 import math
-import statistics
 import time
 
 import numpy as np
@@ -68,12 +67,7 @@ def matmul_peak(threads: int, n: int = 2048, repeats: int = 5) -> float:
     rng = np.random.default_rng(0)
     feed = {"a": rng.standard_normal((n, n), dtype=np.float32), "b": rng.standard_normal((n, n), dtype=np.float32)}
     session.run(None, feed)  # warm-up
-    seconds = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        session.run(None, feed)
-        seconds.append(time.perf_counter() - start)
-    return 2 * n ** 3 / min(seconds)
+    return 2 * n ** 3 / min(repeat_seconds(lambda: session.run(None, feed), repeats))
 
 
 def torch_matmul_peak(threads: int, n: int = 2048, repeats: int = 5) -> float:
@@ -87,11 +81,17 @@ def torch_matmul_peak(threads: int, n: int = 2048, repeats: int = 5) -> float:
         gen = torch.Generator().manual_seed(0)
         a, b = torch.randn(n, n, generator=gen), torch.randn(n, n, generator=gen)
         torch.mm(a, b)  # warm-up
-        seconds = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            torch.mm(a, b)
-            seconds.append(time.perf_counter() - start)
+        seconds = repeat_seconds(lambda: torch.mm(a, b), repeats)
     finally:
         torch.set_num_threads(before)
     return 2 * n ** 3 / min(seconds)
+
+
+def repeat_seconds(call, repeats: int) -> list[float]:
+    """Wall seconds of each of `repeats` calls of call()."""
+    seconds = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        call()
+        seconds.append(time.perf_counter() - start)
+    return seconds

@@ -13,11 +13,10 @@ import cv2
 import numpy as np
 
 from runtime.errors import InputError
-from runtime.fields import read_regular_file
 from runtime.geometry import invert_transform
 from runtime.image_header import captured_stderr
 from runtime.model_config import CAMERA_NAMES
-from runtime.scene import IMREAD_FLAGS, Camera, Frame, Scene, check_image_header, load_image
+from runtime.scene import Camera, Frame, Scene, decode_image_unchecked, load_image
 
 # The V images of a frame are decoded and resized at once in this many threads (OpenCV releases the GIL).
 DECODE_THREADS = max(1, min(len(CAMERA_NAMES), os.cpu_count() or 1))
@@ -78,8 +77,15 @@ def preprocess_frame(scene: Scene, frame: Frame, config: dict,
         images = _parallel_images(scene, frame, cams, width, height, min(threads, len(cams)))
     else:
         images = [model_image(load_image(scene, frame, cam), width, height) for cam in cams]
-    projections = np.stack([ego_to_img(scene.cameras[cam], width, height) for cam in cams])  # [V, 4, 4]
-    return np.stack(images), projections.astype(np.float32)  # [V, H, W, 3], [V, 4, 4]
+    return np.stack(images), frame_projections(scene, config)  # [V, H, W, 3], [V, 4, 4]
+
+
+def frame_projections(scene: Scene, config: dict) -> np.ndarray:
+    """ego_to_img float32 [V, 4, 4] of the scene's cameras in camera_order, at the config's input size (the
+    same for every frame of a scene; preprocess_frame returns it beside the images)."""
+    width, height = config["image_width"], config["image_height"]
+    projections = [ego_to_img(scene.cameras[cam], width, height) for cam in camera_order(scene)]
+    return np.stack(projections).astype(np.float32)
 
 
 def _parallel_images(scene: Scene, frame: Frame, cams: list[str], width: int, height: int,
@@ -104,16 +110,9 @@ def _parallel_images(scene: Scene, frame: Frame, cams: list[str], width: int, he
 
 
 def _decode_unchecked(scene: Scene, frame: Frame, cam: str, width: int, height: int) -> np.ndarray | None:
-    """load_image's steps without its stderr capture (the caller holds one): the header is checked before
-    decoding; None where the decoder fails or disagrees with the header."""
-    path, c = scene.image_path(frame, cam), scene.cameras[cam]
-    field = scene.image_field(frame, cam)
-    data = read_regular_file(path, field)
-    check_image_header(path, field, lambda offset, n: data[offset:offset + n], c)
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), IMREAD_FLAGS)
-    if img is None or img.shape[:2] != (c.height, c.width):
-        return None
-    return model_image(img, width, height)
+    """decode_image_unchecked (the caller holds the stderr capture) + model_image; None where it gave None."""
+    img = decode_image_unchecked(scene, frame, cam)
+    return None if img is None else model_image(img, width, height)
 
 
 def _decode_pool(threads: int) -> ThreadPoolExecutor:

@@ -28,7 +28,7 @@ MAX_IMAGE_PIXELS = 40_000_000
 MAX_PATH_BYTES = 4095  # PATH_MAX less its NUL; each name at most 255 bytes (NAME_MAX)
 # The stored pixel grid is what the intrinsics describe, and what the header declares: an EXIF rotation
 # would make the decoded size differ from both.
-IMREAD_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+_IMREAD_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 
 
 @dataclass(frozen=True)
@@ -151,12 +151,12 @@ def _check_image_file(path: Path, field: str, camera: Camera) -> None:
             fh.seek(offset)
             return fh.read(n)
         try:
-            check_image_header(path, field, read, camera)
+            _check_header(path, field, read, camera)
         except OSError as e:
             raise InputError(path, field, f"cannot read image: {e.strerror}") from None
 
 
-def check_image_header(path: Path, field: str, read, camera: Camera) -> str:
+def _check_header(path: Path, field: str, read, camera: Camera) -> str:
     """-> "JPEG" or "PNG"; refuses another format, a corrupt header, or a size other than the declared one."""
     try:
         kind, width, height = image_header(read)
@@ -243,17 +243,37 @@ def read_scene(path: str | Path, check_images: bool = True) -> Scene:
     return Scene(root, name, cameras, frames, annotations)
 
 
+def _read_checked(scene: Scene, frame: Frame, cam: str) -> tuple[Path, str, bytes, str]:
+    """-> (path, field, file bytes, "JPEG" | "PNG"), the header checked (format and the declared size)."""
+    path = scene.image_path(frame, cam)
+    field = scene.image_field(frame, cam)
+    data = read_regular_file(path, field)
+    return path, field, data, _check_header(path, field, lambda offset, n: data[offset:offset + n],
+                                            scene.cameras[cam])
+
+
+def _decode(data: bytes) -> np.ndarray | None:
+    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _IMREAD_FLAGS)
+
+
+def decode_image_unchecked(scene: Scene, frame: Frame, cam: str) -> np.ndarray | None:
+    """load_image without its stderr capture, for a caller that holds one around several decodes: the header is
+    checked the same way (an InputError), but a decode that fails or disagrees with the header gives None, and
+    the decoder's own complaints are left on stderr for the caller to judge (then redo it with load_image)."""
+    _, _, data, _ = _read_checked(scene, frame, cam)
+    img = _decode(data)
+    c = scene.cameras[cam]
+    return None if img is None or img.shape[:2] != (c.height, c.width) else img
+
+
 def load_image(scene: Scene, frame: Frame, cam: str) -> np.ndarray:
     """Decode one camera image as uint8 [H, W, 3] BGR. Its header is checked first (JPEG or PNG, the declared
     size), so nothing larger than the declared size is ever decoded; corrupt data is refused in one line."""
-    path = scene.image_path(frame, cam)
-    field = scene.image_field(frame, cam)
+    path, field, data, kind = _read_checked(scene, frame, cam)
     c = scene.cameras[cam]
-    data = read_regular_file(path, field)
-    kind = check_image_header(path, field, lambda offset, n: data[offset:offset + n], c)
     # libpng and libjpeg print their own complaints on stderr; they belong in our one line instead.
     with captured_stderr() as messages:
-        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), IMREAD_FLAGS)
+        img = _decode(data)
     lines = [printable(line.strip())[:200] for line in messages.text().splitlines() if line.strip()]
     # libpng's and libjpeg's own words rather than OpenCV's "[ WARN:0@...]" around them
     complaint = next((line for line in lines if not line.startswith("[")), lines[0] if lines else "")

@@ -11,7 +11,7 @@ import numpy as np
 from runtime.errors import InputError
 from runtime.geometry import boxes_world_to_ego, quat_to_yaw
 from runtime.model_config import BOX_CODE_SIZE, TRACKING_CLASSES, ModelConfig
-from runtime.preprocess import camera_order, ego_to_img, preprocess_frame
+from runtime.preprocess import frame_projections, preprocess_frame
 from runtime.scene import Box, Scene, read_scene
 
 
@@ -104,18 +104,14 @@ class ClipDataset:
     def frame(self, scene: Scene, k: int, index: int = -1) -> ClipFrame:
         fr = scene.frames[k]
         if self.skip_images is not None and index >= 0 and self.skip_images(index):
-            images, ego_to_img = None, np.stack([ego_to_img_of(scene, cam, self.config) for cam in camera_order(scene)])
+            images, ego_to_img = None, frame_projections(scene, self.config_dict)
         else:
             images, ego_to_img = preprocess_frame(scene, fr, self.config_dict)
         targets = frame_targets(scene.annotations.get(fr.token, []), fr.ego_to_world, self.config.pc_range)
-        return ClipFrame(images, ego_to_img.astype(np.float32), np.asarray(fr.ego_to_world, np.float64),
-                         int(fr.timestamp_us), targets, index)
+        return ClipFrame(images, ego_to_img, np.asarray(fr.ego_to_world, np.float64), int(fr.timestamp_us), targets,
+                         index)
 
     def __getitem__(self, i: int) -> list[ClipFrame]:
         si, start = self.clips[i]
         return [self.frame(self.scenes[si], k, self.offsets[si] + k) for k in range(start, start + self.clip_len)]
 
-
-def ego_to_img_of(scene: Scene, cam: str, config: ModelConfig) -> np.ndarray:
-    """The projection preprocess_frame gives camera `cam`, without decoding its image."""
-    return ego_to_img(scene.cameras[cam], config.image_width, config.image_height)

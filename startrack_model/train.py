@@ -151,8 +151,9 @@ class ClipLoss(nn.Module):
                 for d in range(out.logits.shape[0]):
                     cls, box = layer_losses(out.logits[d, n_match:], out.boxes[d, n_match:], dn_target, gt_labels,
                                             gt_boxes, self.weights)
-                    total = total + self.dn_weight * (cls + box)
-                    dn_sum += float(self.dn_weight * (cls + box).detach())
+                    term = self.dn_weight * (cls + box)
+                    total = total + term
+                    dn_sum += float(term.detach())
                 out = DecoderLayers(*(x[:, :n_match] for x in out))
             logits_np = out.logits.detach().float().cpu().numpy()  # [D, N, K]
             boxes_np = out.boxes.detach().float().cpu().numpy()  # [D, N, 10]

@@ -49,7 +49,8 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
 @user_errors
 def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, resume: bool, steps: int,
           lr: float | None, clip_len: int, seed: int, threads: int | None, bf16: bool, freeze: tuple[str, ...],
-          save_every: int, aux_weight: float, snapshot_every: int, dn_queries: int, feature_cache: str | None, birth: float, keep: float, pretrain_lmm: bool):
+          save_every: int, aux_weight: float, snapshot_every: int, dn_queries: int, feature_cache: str | None,
+          birth: float, keep: float, pretrain_lmm: bool):
     """Train a STAR-Track checkpoint (MUTR3D clip training), or pretrain its latent motion model."""
     lr = lr if lr is not None else (1e-3 if pretrain_lmm else 2e-4)
     checks = [("--steps", steps >= 1, f"must be >= 1, got {steps}"),
@@ -93,8 +94,8 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
     if cfg is None and init_ckpt is None and not resume:
         cfg = preset("tiny")
     options = TrainOptions(steps=steps, lr=lr, clip_len=clip_len, seed=seed, bf16=bf16, save_every=save_every,
-                           freeze=tuple(freeze), aux_weight=aux_weight, snapshot_every=snapshot_every, dn_queries=dn_queries,
-                           feature_cache=feature_cache)
+                           freeze=tuple(freeze), aux_weight=aux_weight, snapshot_every=snapshot_every,
+                           dn_queries=dn_queries, feature_cache=feature_cache)
     result = run_train(data=data, out=out, options=options, config=cfg, init=init_ckpt, resume=resume)
     if result.losses:
         click.echo(f"wrote {out}: step {result.step}, last loss {result.losses[-1]:.4f}")
