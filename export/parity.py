@@ -21,7 +21,7 @@ from scipy.special import expit
 from runtime.graphs import Graphs, feature_names
 from runtime.preprocess import preprocess_frame
 from runtime.scene import Scene
-from runtime.tracker import Tracker, TrackerThresholds
+from runtime.tracker import Tracker, TrackerThresholds, duplicates
 
 PARITY_FORMAT = "startrack.parity/1"
 
@@ -216,12 +216,16 @@ def _pair(x: float, y: float) -> str:
 
 
 def threshold_flips(track_ids: np.ndarray, eager_logits: np.ndarray, onnx_logits: np.ndarray, num_queries: int,
-                    th: TrackerThresholds) -> list[str]:
+                    th: TrackerThresholds, eager_boxes: np.ndarray | None = None,
+                    onnx_boxes: np.ndarray | None = None) -> list[str]:
     """Decisions the two decoder outputs take differently: rows [0, Q) against birth, track rows against
-    keep (miss / emitted) and birth (misses reset)."""
+    keep (miss / emitted) and birth (misses reset), and with nms_radius (given the decoded boxes) the
+    duplicate decisions."""
     se = expit(np.asarray(eager_logits, np.float64).max(axis=1))  # [N]
     so = expit(np.asarray(onnx_logits, np.float64).max(axis=1))
     out = []
+    if th.nms_radius > 0 and eager_boxes is not None and onnx_boxes is not None:
+        out += _duplicate_flips(track_ids, eager_logits, onnx_logits, eager_boxes, onnx_boxes, num_queries, th)
     for q in range(num_queries):
         if (se[q] >= th.birth) != (so[q] >= th.birth):
             born = "eager" if se[q] >= th.birth else "onnx"
@@ -232,6 +236,24 @@ def threshold_flips(track_ids: np.ndarray, eager_logits: np.ndarray, onnx_logits
         for name, value in (("keep", th.keep), ("birth", th.birth)):
             if (x >= value) != (y >= value):
                 out.append(f"track {int(tid)} score {_pair(x, y)} across {name}={value:g}")
+    return out
+
+
+def _duplicate_flips(track_ids, eager_logits, onnx_logits, eager_boxes, onnx_boxes, num_queries: int,
+                     th: TrackerThresholds) -> list[str]:
+    """The rows that runtime.tracker.duplicates calls a duplicate in one decoder output and not in the other."""
+    masks = []
+    for logits, boxes in ((eager_logits, eager_boxes), (onnx_logits, onnx_boxes)):
+        logits = np.asarray(logits)
+        score = expit(logits.max(axis=1)).astype(np.float32)
+        born = np.flatnonzero(score[:num_queries] >= th.birth)
+        dup_tracks, kept = duplicates(np.asarray(boxes)[:, :2], score, logits.argmax(axis=1), born, num_queries, th)
+        masks.append((dup_tracks, set(born.tolist()) - set(kept.tolist())))
+    (te, qe), (to, qo) = masks
+    out = [f"track {int(tid)} is a duplicate (nms_radius={th.nms_radius:g}) in {'eager' if te[j] else 'onnx'} only"
+           for j, tid in enumerate(track_ids) if j < len(te) and j < len(to) and te[j] != to[j]]
+    out += [f"query {q} is a duplicate (nms_radius={th.nms_radius:g}), not born, in {'eager' if q in qe else 'onnx'} "
+            "only" for q in sorted(qe ^ qo)]
     return out
 
 
@@ -258,7 +280,8 @@ def stepwise(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: TrackerThres
         eager_boxes = tracker.emit(frame.ego_to_world, frame.token)
         problems = compare_boxes(eager_boxes, onnx_boxes)
         if problems:
-            problems += threshold_flips(track_ids, out.logits, theirs["logits"], q, thresholds)
+            problems += threshold_flips(track_ids, out.logits, theirs["logits"], q, thresholds, out.boxes,
+                                        theirs["boxes"])
         per_frame.append({"frame": i, "token": frame.token, "tracks_in": int(len(track_ids)),
                           "emitted": len(eager_boxes), "ids": sorted((b["tracking_id"] for b in eager_boxes), key=int),
                           "box_max_diff": max_box_diffs(eager_boxes, onnx_boxes), "problems": problems})
@@ -269,11 +292,11 @@ def stepwise(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: TrackerThres
 
 class _ScoreRecorder:
     def __init__(self):
-        self.logits = None
+        self.logits = self.boxes = None
 
     def __call__(self, graph: str, inputs: dict, outputs: dict) -> None:
         if graph == "decoder":
-            self.logits = outputs["logits"]
+            self.logits, self.boxes = outputs["logits"], outputs["boxes"]
 
 
 def run_loop(graphs: Graphs, scene: Scene, thresholds: TrackerThresholds, frames=None) -> list[dict]:
@@ -286,7 +309,7 @@ def run_loop(graphs: Graphs, scene: Scene, thresholds: TrackerThresholds, frames
         ids_in = tracker.tracks.id.copy()
         boxes = tracker.step(images, ego_to_img, frame.ego_to_world, frame.timestamp_us, sample_token=frame.token)
         t = tracker.tracks
-        out.append({"token": frame.token, "ids_in": ids_in, "logits": rec.logits, "boxes": boxes,
+        out.append({"token": frame.token, "ids_in": ids_in, "logits": rec.logits, "rows": rec.boxes, "boxes": boxes,
                     "ids": t.id.copy(), "misses": t.misses.copy()})
     return out
 
@@ -302,7 +325,7 @@ def independent(eager_run: list[dict], onnx_run: list[dict], num_queries: int, t
             problems.append(f"track tables differ: eager ids {e['ids'].tolist()} misses {e['misses'].tolist()}, "
                             f"onnx ids {o['ids'].tolist()} misses {o['misses'].tolist()}")
         if problems and first is None:
-            why = (threshold_flips(e["ids_in"], e["logits"], o["logits"], num_queries, thresholds)
+            why = (threshold_flips(e["ids_in"], e["logits"], o["logits"], num_queries, thresholds, e["rows"], o["rows"])
                    if np.array_equal(e["ids_in"], o["ids_in"]) else [])
             first = {"frame": i, "token": e["token"], "problems": problems,
                      "why": why or ["no threshold decision differs: the numbers drifted beyond tolerance"]}

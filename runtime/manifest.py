@@ -1,4 +1,4 @@
-"""The artifacts manifest (format startrack.artifacts/3, and /1 and /2 still read): reading it and verifying every
+"""The artifacts manifest (format startrack.artifacts/4, and /1 to /3 still read): reading it and verifying every
 claim it makes (graph files, hashes, config, thresholds, each graph's precision and the int8 calibration, and the
 names/dtypes/shapes of each onnxruntime session).
 
@@ -27,13 +27,18 @@ from runtime.model_config import BOX_CODE_SIZE, ModelConfig
 from runtime.tracker import TrackerThresholds
 
 FORMAT_1, FORMAT_2, FORMAT_3 = "startrack.artifacts/1", "startrack.artifacts/2", "startrack.artifacts/3"
-# what export writes: /2 + each graph's precision and the calibration of the int8 ones (/2: /1 + max_tracks)
-MANIFEST_FORMAT = FORMAT_3
-MANIFEST_FORMATS = (FORMAT_1, FORMAT_2, FORMAT_3)  # what the runtime reads
-# The lifecycle fields each format states; /1 had no table size, and reads as TrackerThresholds' default.
+FORMAT_4 = "startrack.artifacts/4"
+# what export writes: /3 + the tracker's nms_radius (/3: /2 + each graph's precision and the calibration of the
+# int8 ones; /2: /1 + max_tracks)
+MANIFEST_FORMAT = FORMAT_4
+MANIFEST_FORMATS = (FORMAT_1, FORMAT_2, FORMAT_3, FORMAT_4)  # what the runtime reads
+# The lifecycle fields each format states; a field a format lacks reads as TrackerThresholds' default (/1 had no
+# table size, /1 to /3 no duplicate suppression: MUTR3D's lifecycle, nms_radius 0).
 THRESHOLD_FIELDS = {FORMAT_1: ("birth", "keep", "max_misses"),
                     FORMAT_2: ("birth", "keep", "max_misses", "max_tracks"),
-                    FORMAT_3: ("birth", "keep", "max_misses", "max_tracks")}
+                    FORMAT_3: ("birth", "keep", "max_misses", "max_tracks"),
+                    FORMAT_4: ("birth", "keep", "max_misses", "max_tracks", "nms_radius")}
+WITH_PRECISION = (FORMAT_3, FORMAT_4)  # formats whose graphs state a precision and whose top level a calibration
 # Numeric precision of a graph's weights and activations; /1 and /2 graphs are all fp32, uncalibrated.
 PRECISIONS = ("fp32", "int8")
 CALIBRATION_METHODS = ("minmax",)  # onnxruntime.quantization's CalibrationMethod.MinMax
@@ -178,7 +183,7 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
     fmt = m.get(data, "format")
     if fmt not in MANIFEST_FORMATS:
         m.fail("format", f"unknown format {fmt!r:.60}, expected one of {list(MANIFEST_FORMATS)}")
-    top_keys = _TOP_KEYS_3 if fmt == FORMAT_3 else _TOP_KEYS
+    top_keys = _TOP_KEYS_3 if fmt in WITH_PRECISION else _TOP_KEYS
     m.no_extra(data, set(top_keys), "")
     for key in top_keys:
         m.get(data, key)
@@ -201,7 +206,7 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
     m.no_extra(graphs_raw, set(GRAPH_NAMES), "graphs")
     graphs = {g: _read_graph(m, g, graphs_raw[g], cfg, fmt) for g in GRAPH_NAMES}
     _check_feature_shapes(m, graphs, cfg.fpn_levels)
-    calibration = _read_calibration(m, data["calibration"], graphs) if fmt == FORMAT_3 else None
+    calibration = _read_calibration(m, data["calibration"], graphs) if fmt in WITH_PRECISION else None
 
     sessions = {}
     for g in GRAPH_NAMES:
@@ -277,9 +282,9 @@ def _read_tensors(m: Fields, raw, where: str, names: tuple) -> tuple:
 def _read_graph(m: Fields, g: str, raw, cfg: ModelConfig, fmt: str) -> GraphSpec:
     where = f"graphs.{g}"
     m.mapping(raw, where)
-    m.no_extra(raw, set(_GRAPH_KEYS_3 if fmt == FORMAT_3 else _GRAPH_KEYS), where)
+    m.no_extra(raw, set(_GRAPH_KEYS_3 if fmt in WITH_PRECISION else _GRAPH_KEYS), where)
     precision = "fp32"
-    if fmt == FORMAT_3:
+    if fmt in WITH_PRECISION:
         precision = m.string(m.get(raw, "precision", where), f"{where}.precision")
         if precision not in PRECISIONS:
             m.fail(f"{where}.precision", f"unknown precision {precision!r:.40}, expected one of {list(PRECISIONS)}")

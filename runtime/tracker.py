@@ -23,6 +23,7 @@ from runtime.submission import MAX_BOXES_PER_FRAME
 # recorder(graph name, inputs by ONNX input name, outputs by ONNX output name), called after every graph call
 Recorder = Callable[[str, dict, dict], None]
 MAX_TRACKS_LIMIT = 100_000  # the largest table a manifest or caller may ask for (the decoder attends over all)
+MAX_NMS_RADIUS = 100.0  # metres: beyond pc_range's extent every same-class pair would be a duplicate
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,10 @@ class TrackerThresholds:
     keep: float = 0.35  # a track below this counts a miss; tracks at or above it are emitted
     max_misses: int = 5  # a track is removed when it has missed this many frames in a row
     max_tracks: int = 1000  # at most this many tracks are kept, the highest scores (`keep` 0 removes none)
+    # Duplicate suppression (not in MUTR3D; 0 turns it off): a track or fresh query whose box centre lies closer
+    # than this many metres (bird's-eye view) to a higher-scoring shown track or birth of the same class is a
+    # duplicate: a track counts a miss and is not shown, a fresh query is not born.
+    nms_radius: float = 0.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -62,8 +67,12 @@ class TrackerThresholds:
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_TRACKS_LIMIT:
             raise InputError(source, "thresholds.max_tracks",
                              f"expected an integer from 1 to {MAX_TRACKS_LIMIT}, got {v!r:.40}")
+        v = get("nms_radius")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= MAX_NMS_RADIUS:
+            raise InputError(source, "thresholds.nms_radius",
+                             f"expected metres from 0 to {MAX_NMS_RADIUS:g}, got {v!r:.40}")
         return cls(birth=float(get("birth")), keep=float(get("keep")), max_misses=int(get("max_misses")),
-                   max_tracks=int(get("max_tracks")))
+                   max_tracks=int(get("max_tracks")), nms_radius=float(v))
 
 
 @dataclass(frozen=True)
@@ -118,6 +127,28 @@ def submission_boxes(tracks: TrackTable, ego_to_world: np.ndarray, sample_token:
             for i in range(len(tracks))]
 
 
+def duplicates(center: np.ndarray, score: np.ndarray, label: np.ndarray, born: np.ndarray, num_queries: int,
+               thresholds: TrackerThresholds) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy bird's-eye-view NMS, per class, over one frame's decoder rows (Q detection rows, then the tracks;
+    center [N, 2] in the ego frame, metres): first the tracks that score at least `keep`, highest first (an
+    older track wins a tie), then the detection rows in `born`, highest first. A row closer than nms_radius to a
+    kept row of its class is a duplicate. -> (duplicate mask over the tracks [T], the births that are not)."""
+    q, r2 = num_queries, thresholds.nms_radius ** 2
+    tracks = q + np.flatnonzero(score[q:] >= thresholds.keep)
+    order = np.concatenate([tracks[np.argsort(-score[tracks], kind="stable")],
+                            born[np.argsort(-score[born], kind="stable")]])
+    c = np.asarray(center, np.float64)[order]
+    close = (((c[:, None] - c[None]) ** 2).sum(axis=-1) < r2) & (label[order][:, None] == label[order][None])
+    close = np.triu(close, k=1)  # a row can only suppress the rows visited after it
+    suppressed = np.zeros(len(order), bool)  # in visiting order
+    for k in np.flatnonzero(close.any(axis=1)):  # rows without a later neighbour suppress nothing
+        if not suppressed[k]:  # kept: it suppresses the later rows near it
+            suppressed |= close[k]
+    duplicate = np.zeros(len(score), bool)
+    duplicate[order] = suppressed
+    return duplicate[q:], born[~duplicate[born]]
+
+
 class Tracker:
     """Owns the track table, the id counter and the previous pose; `step` runs one frame."""
 
@@ -129,6 +160,7 @@ class Tracker:
         self.num_queries = int(graphs.config["num_queries"])
         self.pc_range = tuple(graphs.config["pc_range"])
         self.tracks = TrackTable.empty(int(graphs.config["embed_dims"]))
+        self.hidden = np.zeros(0, bool)  # [T] duplicates of this frame (thresholds.nms_radius): not shown
         self.next_id = 0
         self.prev_ego_to_world: np.ndarray | None = None
         self.prev_timestamp_us: int | None = None
@@ -178,7 +210,8 @@ class Tracker:
     def update(self, out: DecoderOutput) -> None:
         """MUTR3D lifecycle: misses below `keep`, reset at `birth`, removal at `max_misses`, births at `birth`,
         then at most `max_tracks` tracks stay, the highest scores. Every surviving track takes the decoder's new
-        query, reference point and box for its row."""
+        query, reference point and box for its row. With nms_radius, duplicates count as misses and are not born
+        (`duplicates`)."""
         th, q = self.thresholds, self.num_queries
         logits = np.asarray(out.logits)
         score = expit(logits.max(axis=1)).astype(np.float32)  # [N], sigmoid is monotonic
@@ -187,17 +220,23 @@ class Tracker:
         def rows(sel, ids, misses):
             return TrackTable(out.query[sel], out.ref[sel], out.boxes[sel], score[sel], label[sel], ids, misses)
 
-        track_score = score[q:]
-        misses = np.where(track_score >= th.birth, 0, self.tracks.misses + (track_score < th.keep))
-        carried = rows(slice(q, None), self.tracks.id, misses.astype(np.int64))
-        carried = carried.select(carried.misses < th.max_misses)
-
         born = np.flatnonzero(score[:q] >= th.birth)
+        track_score = score[q:]
+        dup = np.zeros(len(track_score), bool)
+        if th.nms_radius > 0:
+            dup, born = duplicates(np.asarray(out.boxes)[:, :2], score, label, born, q, th)
+        misses = np.where((track_score >= th.birth) & ~dup, 0,
+                          self.tracks.misses + ((track_score < th.keep) | dup))
+        carried = rows(slice(q, None), self.tracks.id, misses.astype(np.int64))
+        alive = carried.misses < th.max_misses
+        carried, dup = carried.select(alive), dup[alive]
+
         kept_tracks, kept_births = self._cap(carried.score, score[born])
-        carried, born = carried.select(kept_tracks), born[kept_births]
+        carried, dup, born = carried.select(kept_tracks), dup[kept_tracks], born[kept_births]
         ids = np.arange(self.next_id, self.next_id + len(born), dtype=np.int64)
         self.next_id += len(born)
         self.tracks = carried.concat(rows(born, ids, np.zeros(len(born), np.int64)))
+        self.hidden = np.concatenate([dup, np.zeros(len(born), bool)])
 
     def _cap(self, track_score: np.ndarray, birth_score: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Boolean masks over the carried tracks and the births that keep the max_tracks highest scores; among
@@ -213,8 +252,9 @@ class Tracker:
         return kept[:len(track_score)], kept[len(track_score):]
 
     def emit(self, ego_to_world: np.ndarray, sample_token: str = "") -> list[dict]:
-        """Tracks scoring at least `keep`, highest first, at most 500, as world-frame submission boxes."""
-        shown = np.flatnonzero(self.tracks.score >= self.thresholds.keep)
+        """Tracks scoring at least `keep` (less this frame's duplicates), highest first, at most 500, as world-frame
+        submission boxes."""
+        shown = np.flatnonzero((self.tracks.score >= self.thresholds.keep) & ~self.hidden)
         shown = shown[np.argsort(-self.tracks.score[shown], kind="stable")][:MAX_BOXES_PER_FRAME]
         return submission_boxes(self.tracks.select(shown), ego_to_world, sample_token)
 

@@ -63,7 +63,7 @@ def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Pa
             write_submission(paths[-1], results)
             boxes += sum(map(len, results.values()))
         row = {"checkpoint": str(ckpt), "step": int(read_checkpoint(ckpt)["meta"].get("step", 0)),
-               "birth": th.birth, "keep": th.keep, "boxes": boxes}
+               "birth": th.birth, "keep": th.keep, "nms_radius": th.nms_radius, "boxes": boxes}
         if boxes:
             summary = evaluate(paths, [s.root for s in scenes])
             row.update({k: _num(summary[k]) for k in KEYS})
@@ -71,9 +71,22 @@ def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Pa
         else:
             row.update({k: None for k in KEYS})
         rows.append(row)
-        click.echo(f"{ckpt.name} step {row['step']} birth {th.birth} keep {th.keep}: "
+        click.echo(f"{ckpt.name} step {row['step']} birth {th.birth} keep {th.keep} nms {th.nms_radius}: "
                    + " ".join(f"{k} {row[k]}" for k in ("amota", "recall", "mota", "ids")), err=True)
     return rows
+
+
+def parse_thresholds(text: str) -> TrackerThresholds:
+    """"birth/keep" or "birth/keep/nms_radius" -> TrackerThresholds (its own checks)."""
+    parts = text.split("/")
+    if len(parts) not in (2, 3):
+        raise click.BadParameter(f"expected birth/keep or birth/keep/nms_radius, got {text!r}")
+    names = ("birth", "keep", "nms_radius")[:len(parts)]
+    try:
+        values = {n: float(v) for n, v in zip(names, parts)}
+    except ValueError:
+        raise click.BadParameter(f"expected numbers, got {text!r}") from None
+    return TrackerThresholds.from_dict(values, "--thresholds")
 
 
 def _num(x):
@@ -90,7 +103,8 @@ def plot(rows: list[dict], path: Path, label_of) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     groups: dict[str, list[dict]] = {}
     for r in rows:
-        groups.setdefault(f"{label_of(r)} @ {r['birth']}/{r['keep']}", []).append(r)
+        nms = f"/{r['nms_radius']}" if r.get("nms_radius") else ""
+        groups.setdefault(f"{label_of(r)} @ {r['birth']}/{r['keep']}{nms}", []).append(r)
     for name, rs in sorted(groups.items()):
         rs = sorted(rs, key=lambda r: r["step"])
         for ax, key in zip(axes, ("amota", "recall")):
@@ -109,13 +123,13 @@ def plot(rows: list[dict], path: Path, label_of) -> None:
 @click.option("--scenes", required=True, multiple=True, help="Annotated scene directories or folders of them.")
 @click.option("--out", required=True, help="JSON list of rows; new rows are appended.")
 @click.option("--thresholds", "pairs", multiple=True, default=("0.4/0.35",), show_default=True,
-              help="birth/keep, repeatable.")
+              help="birth/keep or birth/keep/nms_radius (metres), repeatable.")
 @click.option("--threads", default=2, show_default=True)
 @click.option("--plot", "plot_path", default=None, help="Also draw AMOTA and recall against the step (PNG).")
 @click.option("--label-from-dir", is_flag=True, help="Label curves by the checkpoint's folder (one per arm).")
 def main(checkpoints, scenes, out, pairs, threads, plot_path, label_from_dir):
     torch.set_num_threads(threads)
-    thresholds = [TrackerThresholds(birth=float(b), keep=float(k)) for b, k in (p.split("/") for p in pairs)]
+    thresholds = [parse_thresholds(p) for p in pairs]
     scene_objs = [read_scene(d) for d in find_scene_dirs(scenes)]
     out_path = Path(out)
     rows = json.loads(out_path.read_text()) if out_path.exists() else []

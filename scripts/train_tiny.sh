@@ -11,8 +11,10 @@
 #   stage 1  continued: --resume to STAGE1_RESUME_STEPS (the cosine schedule restarts from the saved state).
 #   stage 1b a second single-frame schedule from the stage-1 weights (a fresh optimiser and warmup), with
 #            DN_QUERIES denoising queries a frame (DN-DETR; training only, not in any graph) when > 0;
-#            then --resume to STAGE1B_RESUME_STEPS (a warm restart of its cosine schedule).
-#   choose   birth/keep: the pair with the best AMOTA on the validation split (never the held-out one).
+#            then --resume to each of STAGE1B_RESUME_STEPS in turn (warm restarts of its cosine schedule).
+#   choose   birth/keep and the duplicate-suppression radius (nms_radius, 0 = MUTR3D's lifecycle): the setting
+#            with the best AMOTA on the validation split (never the held-out one); ties go to the higher birth,
+#            then to the smaller radius, so MUTR3D's 0.4/0.35 without suppression wins when nothing scores.
 #   stage 2  LMM pretraining (paper Sec. IV-A) on the tracks of the stage-1 model without LMM.
 #   stage 3  STAR-Track: 3-frame clips with the backbone + FPN fixed (paper), LMM and track embedding learning,
 #            the backbone features read from a cache filled on first use (the same loss as live features).
@@ -32,7 +34,7 @@ STAGE1_STEPS=${STAGE1_STEPS:-8000}
 STAGE1_LR=${STAGE1_LR:-3e-4}
 STAGE1_RESUME_STEPS=${STAGE1_RESUME_STEPS:-12000}
 STAGE1B_STEPS=${STAGE1B_STEPS:-6000}
-STAGE1B_RESUME_STEPS=${STAGE1B_RESUME_STEPS:-10000}
+STAGE1B_RESUME_STEPS=${STAGE1B_RESUME_STEPS:-"10000 16000"}
 STAGE1B_LR=${STAGE1B_LR:-2e-4}
 DN_QUERIES=${DN_QUERIES:-100}
 AUX_WEIGHT=${AUX_WEIGHT:-1.0}
@@ -40,7 +42,8 @@ LMM_STEPS=${LMM_STEPS:-1500}
 STAGE3_STEPS=${STAGE3_STEPS:-300}
 STAGE3_LR=${STAGE3_LR:-1e-4}
 SEEDS=${SEEDS:-"0 1"}
-GRID=${GRID:-"0.4/0.35 0.3/0.25 0.25/0.2 0.2/0.15"}
+GRID=${GRID:-"0.4/0.35 0.3/0.25 0.25/0.2 0.2/0.15"}  # birth/keep pairs
+NMS_GRID=${NMS_GRID:-"0 1 2 3"}  # duplicate-suppression radii (metres) tried with each pair
 THREADS=${THREADS:-$(nproc)}
 STARTRACK=${STARTRACK:-startrack}
 PYTHON=${PYTHON:-python3}
@@ -87,22 +90,25 @@ train_stage "$WORK/stage1.pt" "$STAGE1_STEPS" --config tiny --clip-len 1 --lr "$
 [ "$STAGE1_RESUME_STEPS" -gt "$STAGE1_STEPS" ] && train_stage "$WORK/stage1.pt" "$STAGE1_RESUME_STEPS"
 train_stage "$WORK/stage1b.pt" "$STAGE1B_STEPS" --init "$WORK/stage1.pt" --clip-len 1 --lr "$STAGE1B_LR" \
   --aux-weight "$AUX_WEIGHT" --dn-queries "$DN_QUERIES" --snapshot-every 2000 --save-every 250
-[ "$STAGE1B_RESUME_STEPS" -gt "$STAGE1B_STEPS" ] && train_stage "$WORK/stage1b.pt" "$STAGE1B_RESUME_STEPS"
+for steps in $STAGE1B_RESUME_STEPS; do
+  if [ "$steps" -gt "$STAGE1B_STEPS" ]; then train_stage "$WORK/stage1b.pt" "$steps"; fi
+done
 S1="$WORK/stage1b.pt"
 
-# Thresholds: the grid on the validation split, best AMOTA wins (ties: the higher birth).
+# Thresholds: the grid on the validation split, best AMOTA wins (ties: the higher birth, then the smaller radius).
 grid_args=()
-for pair in $GRID; do grid_args+=(--thresholds "$pair"); done
+for pair in $GRID; do for r in $NMS_GRID; do grid_args+=(--thresholds "$pair/$r"); done; done
 [ -f "$WORK/val_grid.json" ] || $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/val" --out "$WORK/val_grid.json" \
   --threads "$THREADS" "${grid_args[@]}" "$S1"
-read -r BIRTH KEEP < <($PYTHON - "$WORK/val_grid.json" <<'EOF'
+read -r BIRTH KEEP NMS < <($PYTHON - "$WORK/val_grid.json" <<'EOF'
 import json, sys
 rows = [r for r in json.load(open(sys.argv[1])) if r["amota"] is not None]
-best = max(rows, key=lambda r: (r["amota"], r["birth"])) if rows else {"birth": 0.4, "keep": 0.35}
-print(best["birth"], best["keep"])
+best = (max(rows, key=lambda r: (r["amota"], r["birth"], -r.get("nms_radius", 0.0))) if rows
+        else {"birth": 0.4, "keep": 0.35})
+print(best["birth"], best["keep"], best.get("nms_radius", 0.0))
 EOF
 )
-echo "thresholds chosen on the validation split: birth $BIRTH keep $KEEP"
+echo "thresholds chosen on the validation split: birth $BIRTH keep $KEEP nms_radius $NMS"
 
 [ -f "$WORK/stage2_lmm.pt" ] || $STARTRACK train --pretrain-lmm --init "$S1" --data "$WORK/lmm_data" \
   --out "$WORK/stage2_lmm.pt" --steps "$LMM_STEPS" --lr 1e-3 --threads "$THREADS" --birth "$BIRTH" --keep "$KEEP"
@@ -117,15 +123,15 @@ for seed in $SEEDS; do
     --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --freeze track_embedding --snapshot-every "$s"
 done
 
-# The held-out split, once, at the chosen thresholds and at MUTR3D's (the same pair twice when they agree).
+# The held-out split, once, at the chosen thresholds and at MUTR3D's (the same setting twice when they agree).
 if [ ! -f "$WORK/heldout.json" ]; then
   $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/heldout" --out "$WORK/heldout.json.partial" \
-    --threads "$THREADS" --thresholds "$BIRTH/$KEEP" --thresholds 0.4/0.35 \
+    --threads "$THREADS" --thresholds "$BIRTH/$KEEP/$NMS" --thresholds 0.4/0.35 \
     "$WORK"/startrack_s*.step"$s".pt "$WORK"/no_lmm_s*.step"$s".pt "$WORK"/no_embedding_s*.step"$s".pt
   mv "$WORK/heldout.json.partial" "$WORK/heldout.json"
 fi
 
 first_seed=${SEEDS%% *}
 cp "$WORK/startrack_s$first_seed.step$s.pt" "$WORK/tiny.pt"
-$STARTRACK export --ckpt "$WORK/tiny.pt" --out "$WORK/tiny" --birth "$BIRTH" --keep "$KEEP" --force
+$STARTRACK export --ckpt "$WORK/tiny.pt" --out "$WORK/tiny" --birth "$BIRTH" --keep "$KEEP" --nms-radius "$NMS" --force
 echo "done: $WORK/tiny.pt and $WORK/tiny (copy both to artifacts/ to ship); held-out scores in $WORK/heldout.json"

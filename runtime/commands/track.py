@@ -26,13 +26,16 @@ from runtime.tracker import TrackerThresholds
               help="Score below which a track counts a miss; tracks at or above it are written.")
 @click.option("--max-misses", type=int, default=TrackerThresholds.max_misses, show_default=True,
               help="Consecutive misses after which a track is removed.")
+@click.option("--nms-radius", type=float, default=TrackerThresholds.nms_radius, show_default=True,
+              help="Duplicate suppression (not in MUTR3D; 0 = off): a same-class box centre closer than this many "
+                   "metres to a higher-scoring one is hidden, and a fresh query there is not born.")
 @user_errors
-def track(ckpt: str, scene_dir: str, out: str, birth: float, keep: float, max_misses: int):
+def track(ckpt: str, scene_dir: str, out: str, birth: float, keep: float, max_misses: int, nms_radius: float):
     """Track one scene with the eager model and write the boxes in the world frame."""
     check_output(out, "--out", inputs=[("--ckpt", ckpt), ("--scene", scene_dir)])
-    check_score_options(birth=birth, keep=keep, max_misses=max_misses)
-    thresholds = TrackerThresholds.from_dict({"birth": birth, "keep": keep, "max_misses": max_misses},
-                                             source="<command line>")
+    check_score_options(birth=birth, keep=keep, max_misses=max_misses, nms_radius=nms_radius)
+    thresholds = TrackerThresholds.from_dict({"birth": birth, "keep": keep, "max_misses": max_misses,
+                                              "nms_radius": nms_radius}, source="<command line>")
     scene = read_scene(scene_dir)  # validate the cheap input before torch starts
     if not Path(ckpt).is_file():
         raise InputError(ckpt, "file", "checkpoint not found")

@@ -136,3 +136,37 @@ def test_stepwise_flags_the_decoder_and_the_flipped_track_on_identical_inputs(sm
         [], [], ["emitted ids differ: eager only ['0'], onnx only []",
                  "track 0 score eager 0.3600 vs onnx 0.3400 across keep=0.35"], [], []]
     assert result["ok"] is False
+
+
+class ScriptedDetectionAt(ScriptedScores):
+    """ScriptedScores whose detection row sits x[f] metres ahead of the ego origin, where the tracks stay."""
+
+    def __init__(self, scores, x):
+        super().__init__(scores)
+        self.x = x
+
+    def decoder(self, feats, ego_to_img, track_query, track_ref):
+        out = super().decoder(feats, ego_to_img, track_query, track_ref)
+        out.boxes[0, 0] = self.x[self.frame]
+        return out
+
+
+def test_independent_run_names_a_duplicate_decision_the_loops_take_differently(small_scene):
+    # frame 0 gives track 0 at the origin; at frame 1 the detection row lies 1.99 m (eager) or 2.01 m (onnx)
+    # from it: a duplicate within nms_radius 2 in eager only, so only onnx gives birth to track 1.
+    th = TrackerThresholds(nms_radius=2.0)
+    scores = [(0.5, 0.0), (0.5, 0.5)] + [(0.1, 0.5)] * 3
+    eager = run_loop(ScriptedDetectionAt(scores, [0.0, 1.99, 0, 0, 0]), small_scene, th)
+    onnx = run_loop(ScriptedDetectionAt(scores, [0.0, 2.01, 0, 0, 0]), small_scene, th)
+    result = independent(eager, onnx, num_queries=1, thresholds=th)
+    assert [f["eager_ids"] for f in result["frames"]] == [["0"]] * 5
+    # (from frame 2 every track row decodes at the origin, so track 1 is then a hidden duplicate of track 0)
+    assert [f["onnx_ids"] for f in result["frames"]] == [["0"], ["0", "1"], ["0"], ["0"], ["0"]]
+    assert result["first_divergence"]["frame"] == 1
+    assert result["first_divergence"]["why"] == ["query 0 is a duplicate (nms_radius=2), not born, in eager only"]
+    plain = TrackerThresholds()  # without suppression both loops give birth to track 1 and keep the same ids
+    result = independent(run_loop(ScriptedDetectionAt(scores, [0.0, 1.99, 0, 0, 0]), small_scene, plain),
+                         run_loop(ScriptedDetectionAt(scores, [0.0, 2.01, 0, 0, 0]), small_scene, plain),
+                         num_queries=1, thresholds=plain)
+    assert [f["eager_ids"] for f in result["frames"]] == [f["onnx_ids"] for f in result["frames"]]
+    assert [f["eager_ids"] for f in result["frames"]] == [["0"]] + [["0", "1"]] * 4

@@ -59,7 +59,7 @@ def edit(artifacts: Path, change) -> Path:
 def test_the_manifest_records_the_int8_backbone_and_its_calibration(built):
     ckpt, _, int8, calib, _ = built
     m = json.loads((int8 / "manifest.json").read_text())
-    assert m["format"] == "startrack.artifacts/3"
+    assert m["format"] == "startrack.artifacts/4"
     assert {g: e["precision"] for g, e in m["graphs"].items()} == {
         "backbone": "int8", "decoder": "fp32", "lmm": "fp32", "track_embedding": "fp32"}
     scene_dir = calib / f"synth-s{CALIBRATION_SEED}-000"
@@ -139,6 +139,7 @@ def test_a_format_2_manifest_still_reads_as_fp32_without_calibration(built, tmp_
     def to_format_2(m):
         m["format"] = "startrack.artifacts/2"
         del m["calibration"]
+        del m["thresholds"]["nms_radius"]
         for g in m["graphs"].values():
             del g["precision"]
 

@@ -201,6 +201,10 @@ def test_threshold_errors_name_the_option(tmp_path):
                        "--keep", "nan"), "<command line>: --keep: expected a score in [0, 1], got nan")
     one_line_error(run("infer", "--onnx", tmp_path / "art", "--scene", tmp_path / "s", "--out", tmp_path / "t.json",
                        "--max-misses", "0"), "<command line>: --max-misses: expected an integer >= 1, got 0")
+    one_line_error(run("track", "--ckpt", tmp_path / "x.pt", "--scene", tmp_path / "s", "--out", tmp_path / "t.json",
+                       "--nms-radius", "-1"), "<command line>: --nms-radius: expected metres from 0 to 100, got -1")
+    one_line_error(run("export", "--ckpt", tmp_path / "x.pt", "--out", tmp_path / "art", "--nms-radius", "nan"),
+                   "<command line>: --nms-radius: expected metres from 0 to 100, got nan")
 
 
 def test_progress_in_a_log_prints_lines_and_one_scene_is_singular(tmp_path, monkeypatch):

@@ -58,10 +58,12 @@ def edit_manifest(artifacts, change):
 
 
 def as_format(m: dict, fmt: str) -> dict:
-    """An export's manifest (format /3) rewritten as an older format: /1 and /2 have no precision and no
-    calibration (and /1 no max_tracks, which the caller removes)."""
+    """An export's manifest (format /4) rewritten as an older format: /1 to /3 have no nms_radius, /1 and /2 no
+    precision and no calibration (and /1 no max_tracks, which the caller removes)."""
     m["format"] = fmt
-    if fmt != "startrack.artifacts/3":
+    if fmt != "startrack.artifacts/4":
+        del m["thresholds"]["nms_radius"]
+    if fmt not in ("startrack.artifacts/3", "startrack.artifacts/4"):
         m.pop("calibration")
         for g in m["graphs"].values():
             g.pop("precision")
@@ -137,19 +139,33 @@ def test_a_missing_graph_file_is_refused(artifacts):
 
 
 def test_an_unknown_format_version_is_refused(artifacts):
-    edit_manifest(artifacts, lambda m: m.update(format="startrack.artifacts/4"))
+    edit_manifest(artifacts, lambda m: m.update(format="startrack.artifacts/5"))
     e = refused(artifacts)
     assert (e.file, e.field) == (str(artifacts / "manifest.json"), "format")
-    assert e.problem == ("unknown format 'startrack.artifacts/4', expected one of "
-                         "['startrack.artifacts/1', 'startrack.artifacts/2', 'startrack.artifacts/3']")
+    assert e.problem == ("unknown format 'startrack.artifacts/5', expected one of ['startrack.artifacts/1', "
+                         "'startrack.artifacts/2', 'startrack.artifacts/3', 'startrack.artifacts/4']")
 
 
-@pytest.mark.parametrize("fmt", ["startrack.artifacts/2", "startrack.artifacts/3"])
-def test_formats_2_and_3_state_the_track_table_size(artifacts, fmt):
+@pytest.mark.parametrize("fmt", ["startrack.artifacts/2", "startrack.artifacts/3", "startrack.artifacts/4"])
+def test_formats_2_to_4_state_the_track_table_size(artifacts, fmt):
     edit_manifest(artifacts, lambda m: as_format(m, fmt)["thresholds"].update(max_tracks=7))
     m = read_manifest(artifacts)
     assert m.format == fmt
     assert m.thresholds == TrackerThresholds(max_tracks=7)
+
+
+def test_format_4_states_the_nms_radius_and_older_formats_read_as_mutr3d_without_it(artifacts):
+    edit_manifest(artifacts, lambda m: m["thresholds"].update(nms_radius=2.5))
+    assert read_manifest(artifacts).thresholds == TrackerThresholds(nms_radius=2.5)
+    edit_manifest(artifacts, lambda m: m["thresholds"].update(nms_radius=-1))
+    e = refused(artifacts)
+    assert (e.field, e.problem) == ("thresholds.nms_radius", "expected metres from 0 to 100, got -1")
+    edit_manifest(artifacts, lambda m: as_format(m, "startrack.artifacts/3"))
+    m = read_manifest(artifacts)
+    assert m.format == "startrack.artifacts/3" and m.thresholds.nms_radius == 0.0
+    edit_manifest(artifacts, lambda m: m["thresholds"].update(nms_radius=2.5))  # not a field of /3
+    e = refused(artifacts)
+    assert (e.field, e.problem) == ("thresholds.nms_radius", "unknown field")
 
 
 def test_a_format_1_manifest_is_still_read_with_the_default_table_size(artifacts):
@@ -174,6 +190,8 @@ def test_a_format_1_manifest_is_still_read_with_the_default_table_size(artifacts
      "thresholds.max_tracks", "expected an integer from 1 to 100000, got 0"),
     ("startrack.artifacts/1", {"birth": 0.4, "keep": 0.35}, "thresholds.max_misses", "missing"),
     ("startrack.artifacts/3", {"birth": 0.4, "keep": 0.35, "max_misses": 5}, "thresholds.max_tracks", "missing"),
+    ("startrack.artifacts/4", {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 9},
+     "thresholds.nms_radius", "missing"),
 ])
 def test_thresholds_must_state_every_field_of_their_format(artifacts, fmt, thresholds, field, problem):
     edit_manifest(artifacts, lambda m: as_format(m, fmt).update(thresholds=thresholds))

@@ -158,15 +158,20 @@ def test_track_table_arrays_stay_equal_length():
 
 def test_thresholds_round_trip_and_validation():
     th = TrackerThresholds()
-    assert th.to_dict() == {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 1000}
+    assert th.to_dict() == {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 1000, "nms_radius": 0.0}
     assert TrackerThresholds.from_dict(th.to_dict()) == th
     assert TrackerThresholds.from_dict({"keep": 0.2}) == TrackerThresholds(keep=0.2)
     assert TrackerThresholds.from_dict({"max_tracks": 7}) == TrackerThresholds(max_tracks=7)
+    assert TrackerThresholds.from_dict({"nms_radius": 2}) == TrackerThresholds(nms_radius=2.0)
     for bad, field in [({"birth": 1.5}, "thresholds.birth"), ({"keep": "x"}, "thresholds.keep"),
                        ({"max_misses": 0}, "thresholds.max_misses"), ({"max_misses": 2.0}, "thresholds.max_misses"),
                        ({"other": 1}, "thresholds.other"), ({"max_tracks": 0}, "thresholds.max_tracks"),
                        ({"max_tracks": 100_001}, "thresholds.max_tracks"), ({"max_tracks": 5.0}, "thresholds.max_tracks"),
-                       ({"max_tracks": True}, "thresholds.max_tracks"), ({"birth": float("nan")}, "thresholds.birth")]:
+                       ({"max_tracks": True}, "thresholds.max_tracks"), ({"birth": float("nan")}, "thresholds.birth"),
+                       ({"nms_radius": -1.0}, "thresholds.nms_radius"),
+                       ({"nms_radius": 101.0}, "thresholds.nms_radius"),
+                       ({"nms_radius": float("nan")}, "thresholds.nms_radius"),
+                       ({"nms_radius": True}, "thresholds.nms_radius")]:
         with pytest.raises(InputError) as e:
             TrackerThresholds.from_dict(bad)
         assert e.value.field == field
@@ -206,3 +211,54 @@ def test_with_keep_0_the_table_stops_growing_at_max_tracks(capsys):
                       [0, 1, 2, 3, 5], [0, 1, 2, 3, 6], [0, 1, 2, 3, 7], [0, 1, 2, 3, 8]]
     assert capsys.readouterr().err == CAP_WARNING
     assert Tracker(graphs, TrackerThresholds()).thresholds.max_tracks == 1000  # the default
+
+
+# Duplicate suppression (thresholds.nms_radius): two same-class detections 0.6 m apart stand for one object
+# seen twice, which an under-trained decoder does; the fake decoder gives each its own detection row.
+TWIN = fake.ScriptedObject(position=(15.6, 4.0, 0.8), velocity=(3.0, 0.5), yaw=0.2)
+
+
+def test_without_nms_a_duplicate_detection_is_a_second_track():
+    emitted = run(fake.ScriptedGraphs([CAR, TWIN], [{0: 0.9, 1: 0.8}] * 6))
+    assert ids(emitted) == [["0", "1"]] * 6
+
+
+def test_nms_radius_keeps_the_duplicate_from_being_born_every_frame():
+    graphs = fake.ScriptedGraphs([CAR, TWIN], [{0: 0.9, 1: 0.8}] * 6)
+    tracker = Tracker(graphs, TrackerThresholds(nms_radius=1.0))
+    assert ids(run(graphs, tracker)) == [["0"]] * 6
+    assert tracker.next_id == 1
+    # beyond the radius both are objects: 0.6 m apart, radius 0.5
+    graphs = fake.ScriptedGraphs([CAR, TWIN], [{0: 0.9, 1: 0.8}] * 6)
+    assert ids(run(graphs, Tracker(graphs, TrackerThresholds(nms_radius=0.5)))) == [["0", "1"]] * 6
+
+
+def test_nms_keeps_the_higher_score_and_is_per_class():
+    graphs = fake.ScriptedGraphs([CAR, TWIN], [{0: 0.7, 1: 0.95}] * 3)
+    emitted = run(graphs, Tracker(graphs, TrackerThresholds(nms_radius=1.0)))
+    assert ids(emitted) == [["0"]] * 3
+    np.testing.assert_allclose(emitted[0][0]["translation"], TWIN.world_at(0.0), atol=1e-4)
+    walker = fake.ScriptedObject(position=TWIN.position, velocity=TWIN.velocity, label=6)  # a pedestrian
+    graphs = fake.ScriptedGraphs([CAR, walker], [{0: 0.9, 1: 0.8}] * 3)
+    emitted = run(graphs, Tracker(graphs, TrackerThresholds(nms_radius=1.0)))
+    assert ids(emitted) == [["0", "1"]] * 3
+    assert [b["tracking_name"] for b in emitted[0]] == ["car", "pedestrian"]
+
+
+def test_a_track_that_runs_into_another_is_hidden_counts_misses_and_is_removed():
+    # The second car starts 3.1 m behind and closes at 0.5 m/s (0.25 m a frame): from frame 9 to 16 it is within
+    # 1 m of the first car's track (which scores higher), so it is hidden and misses; at its 5th miss (frame 13)
+    # it is removed, and its fresh detections are not born. At frame 17 it is 1.15 m ahead: born with a new id.
+    ahead = fake.ScriptedObject(position=(11.9, 4.0, 0.8), velocity=(3.5, 0.5), yaw=0.2)
+    times = [1_000_000 + 500_000 * f for f in range(20)]
+    graphs = fake.ScriptedGraphs([CAR, ahead], [{0: 0.9, 1: 0.8}] * 20, timestamps_us=times)
+    tracker = Tracker(graphs, TrackerThresholds(nms_radius=1.0))
+    emitted, tables = [], []
+    for f in range(graphs.frames):
+        emitted.append(tracker.step(*graphs.step_inputs(f)))
+        tables.append(tracker.tracks.id.tolist())
+    gap = [float(np.linalg.norm(CAR.world_at(0.5 * f)[:2] - ahead.world_at(0.5 * f)[:2])) for f in range(20)]
+    assert [f for f in range(20) if gap[f] < 1.0] == list(range(9, 17))  # the scenario is what the comment says
+    assert ids(emitted) == [["0", "1"]] * 9 + [["0"]] * 8 + [["0", "2"]] * 3
+    assert tables == [[0, 1]] * 13 + [[0]] * 4 + [[0, 2]] * 3
+    assert tracker.tracks.misses.tolist() == [0, 0]
