@@ -296,6 +296,22 @@ class TrainResult:
     losses: list[float]  # per step of this run, this process's clip
 
 
+def _saved_options(out: Path, raw) -> TrainOptions:
+    """The options a resumable checkpoint was trained with; one that names an option this version does not know
+    (another version of startrack, or a tampered file) is refused, naming it."""
+    if not isinstance(raw, dict):
+        raise InputError(out, "train.options", "expected a mapping")
+    known = {f.name for f in dataclasses.fields(TrainOptions)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise InputError(out, f"train.options.{unknown[0]}", "unknown option: not written by this version of "
+                                                             "startrack train")
+    try:
+        return TrainOptions.from_dict(raw)
+    except (TypeError, ValueError) as e:
+        raise InputError(out, "train.options", f"not the options startrack train writes ({e})") from None
+
+
 def _start(out: Path, config: ModelConfig | None, init: str | None, options: TrainOptions, resume: bool):
     """-> (model, options, train state or None). Resuming takes the saved options except steps."""
     if resume:
@@ -306,7 +322,7 @@ def _start(out: Path, config: ModelConfig | None, init: str | None, options: Tra
         if config is not None and config != cfg:
             raise InputError(out, "config", f"checkpoint holds config {cfg.name!r}, not {config.name!r}")
         state = obj["train"]
-        saved = TrainOptions.from_dict(state["options"])
+        saved = _saved_options(out, state.get("options"))
         if options.steps < state["step"]:
             raise InputError("<command line>", "--steps", f"{options.steps} is below the saved step {state['step']}")
         return model, dataclasses.replace(saved, steps=options.steps), state

@@ -1,5 +1,5 @@
 """`startrack export --precision int8 --calibrate`: the backbone in static QDQ int8, calibrated on a synthetic scene
-that is not the parity scene; the manifest (startrack.artifacts/3) records each graph's precision and the
+that is not the parity scene; the manifest (startrack.artifacts/4) records each graph's precision and the
 calibration, the runtime verifies both, and `startrack parity` compares the int8 graphs with the fp32 ONNX ones
 at the int8 bounds, while an fp32 artifact is still compared with eager at the fp32 ones."""
 

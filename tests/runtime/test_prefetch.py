@@ -80,17 +80,21 @@ def test_a_line_written_to_stderr_while_a_frame_decodes_is_kept(scene_dir, capfd
     tracker's warning from the main thread while the next frame is prefetched) reaches stderr all the same, and
     the images are still the serial bytes. The real decoder runs; the wrapper only writes the line once."""
     import os
+    import threading
 
     import cv2
 
     scene = read_scene(scene_dir)
     config = {"num_cams": 6, "image_width": 352, "image_height": 192}
     serial = preprocess_frame(scene, scene.frames[0], config, threads=1)[0]
-    real, said = cv2.imdecode, []
+    real, said, lock = cv2.imdecode, [], threading.Lock()
 
     def imdecode(buf, flags):
-        if not said:
-            said.append(os.write(2, b"warning: from another thread\n"))
+        with lock:  # two decode threads may arrive at once: exactly one of them writes the line
+            first = not said
+            said.append(True)
+        if first:
+            os.write(2, b"warning: from another thread\n")
         return real(buf, flags)
 
     monkeypatch.setattr(cv2, "imdecode", imdecode)

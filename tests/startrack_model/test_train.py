@@ -2,6 +2,7 @@
 checkpoints load and resume bit for bit after a crash, bad input is one line; LMM pretraining lowers its MSE."""
 
 import dataclasses
+import io
 import socket
 
 import numpy as np
@@ -268,6 +269,16 @@ def test_command_trains_resumes_and_refuses_bad_input(data, tmp_path):
     r = runner.invoke(main, ["train", "--data", str(data), "--out", out, "--resume", "--steps", "3"])
     assert r.exit_code == 0, r.output
     assert read_checkpoint(out)["train"]["step"] == 3
+    tampered = torch.load(out, weights_only=True)
+    tampered["train"]["options"]["balance_classes"] = True  # an option this version does not have
+    buf = io.BytesIO()
+    torch.save(tampered, buf)
+    (tmp_path / "tampered.pt").write_bytes(buf.getvalue())
+    r = runner.invoke(main, ["train", "--data", str(data), "--out", str(tmp_path / "tampered.pt"), "--resume",
+                             "--steps", "4"])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert r.stderr == (f"error: {tmp_path / 'tampered.pt'}: train.options.balance_classes: unknown option: not "
+                        "written by this version of startrack train\n")
 
     for args in (["train", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.pt")],
                  ["train", "--data", str(tmp_path), "--out", str(tmp_path / "x.pt")],  # no scene.json below
