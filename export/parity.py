@@ -21,7 +21,7 @@ from scipy.special import expit
 from runtime.graphs import Graphs, feature_names
 from runtime.preprocess import preprocess_frame
 from runtime.scene import Scene
-from runtime.tracker import Tracker, TrackerThresholds, duplicates
+from runtime.tracker import Tracker, TrackerThresholds, duplicates, row_scores
 
 PARITY_FORMAT = "startrack.parity/1"
 
@@ -244,14 +244,13 @@ def _duplicate_flips(track_ids, eager_logits, onnx_logits, eager_boxes, onnx_box
     """The rows that runtime.tracker.duplicates calls a duplicate in one decoder output and not in the other."""
     masks = []
     for logits, boxes in ((eager_logits, eager_boxes), (onnx_logits, onnx_boxes)):
-        logits = np.asarray(logits)
-        score = expit(logits.max(axis=1)).astype(np.float32)
+        score, label = row_scores(logits)
         born = np.flatnonzero(score[:num_queries] >= th.birth)
-        dup_tracks, kept = duplicates(np.asarray(boxes)[:, :2], score, logits.argmax(axis=1), born, num_queries, th)
+        dup_tracks, kept = duplicates(np.asarray(boxes)[:, :2], score, label, born, num_queries, th)
         masks.append((dup_tracks, set(born.tolist()) - set(kept.tolist())))
     (te, qe), (to, qo) = masks
     out = [f"track {int(tid)} is a duplicate (nms_radius={th.nms_radius:g}) in {'eager' if te[j] else 'onnx'} only"
-           for j, tid in enumerate(track_ids) if j < len(te) and j < len(to) and te[j] != to[j]]
+           for j, tid in enumerate(track_ids) if te[j] != to[j]]
     out += [f"query {q} is a duplicate (nms_radius={th.nms_radius:g}), not born, in {'eager' if q in qe else 'onnx'} "
             "only" for q in sorted(qe ^ qo)]
     return out

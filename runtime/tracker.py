@@ -127,6 +127,12 @@ def submission_boxes(tracks: TrackTable, ego_to_world: np.ndarray, sample_token:
             for i in range(len(tracks))]
 
 
+def row_scores(logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Decoder logits [N, K] -> (score [N] float32, the highest class sigmoid; label [N] int64, its class)."""
+    logits = np.asarray(logits)
+    return expit(logits.max(axis=1)).astype(np.float32), logits.argmax(axis=1).astype(np.int64)  # sigmoid is monotonic
+
+
 def duplicates(center: np.ndarray, score: np.ndarray, label: np.ndarray, born: np.ndarray, num_queries: int,
                thresholds: TrackerThresholds) -> tuple[np.ndarray, np.ndarray]:
     """Greedy bird's-eye-view NMS, per class, over one frame's decoder rows (Q detection rows, then the tracks;
@@ -213,9 +219,7 @@ class Tracker:
         query, reference point and box for its row. With nms_radius, duplicates count as misses and are not born
         (`duplicates`)."""
         th, q = self.thresholds, self.num_queries
-        logits = np.asarray(out.logits)
-        score = expit(logits.max(axis=1)).astype(np.float32)  # [N], sigmoid is monotonic
-        label = logits.argmax(axis=1).astype(np.int64)  # [N]
+        score, label = row_scores(out.logits)  # [N], [N]
 
         def rows(sel, ids, misses):
             return TrackTable(out.query[sel], out.ref[sel], out.boxes[sel], score[sel], label[sel], ids, misses)

@@ -17,6 +17,7 @@ from torch import nn
 
 from runtime.progress import progressbar
 from runtime.errors import InputError
+from runtime.fields import Fields
 from runtime.geometry import ego_motion, move_reference_points, object_motion, rigid_to_9d
 from runtime.model_config import ModelConfig
 from startrack_model.aux_head import DenseAuxHead, dense_aux_loss, dense_targets
@@ -299,13 +300,9 @@ class TrainResult:
 def _saved_options(out: Path, raw) -> TrainOptions:
     """The options a resumable checkpoint was trained with; one that names an option this version does not know
     (another version of startrack, or a tampered file) is refused, naming it."""
-    if not isinstance(raw, dict):
-        raise InputError(out, "train.options", "expected a mapping")
-    known = {f.name for f in dataclasses.fields(TrainOptions)}
-    unknown = sorted(set(raw) - known)
-    if unknown:
-        raise InputError(out, f"train.options.{unknown[0]}", "unknown option: not written by this version of "
-                                                             "startrack train")
+    fields = Fields(out)
+    fields.no_extra(fields.mapping(raw, "train.options"), {f.name for f in dataclasses.fields(TrainOptions)},
+                    "train.options")
     try:
         return TrainOptions.from_dict(raw)
     except (TypeError, ValueError) as e:

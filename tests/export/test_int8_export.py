@@ -15,7 +15,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))  # tests/ has no __init__.py: find the helper under any import mode
 from artifact_builders import TINY, cli, make_scene, shared_tiny  # noqa: E402
 
-from export.parity import DEFAULT_TOLERANCES, INT8_TOLERANCES  # noqa: E402
+from export.parity import DEFAULT_TOLERANCES, INT8_TOLERANCES, tolerance_for  # noqa: E402
 from runtime.errors import InputError  # noqa: E402
 from runtime.fields import file_sha256  # noqa: E402
 from runtime.manifest import read_manifest  # noqa: E402
@@ -88,18 +88,28 @@ def test_only_the_backbone_holds_quantize_and_dequantize_nodes(built):
         n.op_type for n in onnx.load(str(fp32 / "backbone.onnx")).graph.node}
 
 
+def passing_parity(tmp_path, *args) -> tuple:
+    """`startrack parity ARGS --report` that must pass -> (the completed process, the report)."""
+    path = tmp_path / "parity.json"
+    r = cli("parity", *args, "--report", path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r, json.loads(path.read_text())
+
+
+def assert_stated_tolerances(rep: dict, table: dict) -> None:
+    """Every graph output of the report passed at the bounds of `table`."""
+    for s in rep["stepwise"]["graphs"]:
+        tol = tolerance_for(s["graph"], s["output"], table=table)
+        assert (s["atol"], s["rtol"], s["ok"]) == (tol.atol, tol.rtol, True), (s["graph"], s["output"])
+
+
 def test_int8_parity_against_the_fp32_onnx_graphs_passes_at_the_int8_bounds(built, tmp_path):
     _, fp32, int8, _, scene = built
-    path = tmp_path / "parity.json"
-    r = cli("parity", "--onnx", int8, "--reference", fp32, "--scene", scene, "--report", path)
-    assert r.returncode == 0, r.stdout + r.stderr
-    rep = json.loads(path.read_text())
+    r, rep = passing_parity(tmp_path, "--onnx", int8, "--reference", fp32, "--scene", scene)
     assert (rep["variant"], rep["reference"], rep["chained_decoder"], rep["tracks_judged"]) == (
         "int8", "fp32 onnx", True, False)
+    assert_stated_tolerances(rep, INT8_TOLERANCES)
     rows = {(s["graph"], s["output"]): s for s in rep["stepwise"]["graphs"]}
-    for (graph, output), s in rows.items():
-        tol = INT8_TOLERANCES[(graph, "feat*") if graph == "backbone" else (graph, output)]
-        assert (s["atol"], s["rtol"], s["ok"]) == (tol.atol, tol.rtol, True), (graph, output)
     # the int8 error is real and measured: the backbone differs from fp32 beyond the fp32 bound
     assert rows[("backbone", "feat0")]["max_rel"] > DEFAULT_TOLERANCES[("backbone", "feat*")].rtol
     assert rep["precision"]["backbone"] == "int8"
@@ -108,14 +118,9 @@ def test_int8_parity_against_the_fp32_onnx_graphs_passes_at_the_int8_bounds(buil
 
 def test_an_fp32_artifact_is_still_compared_with_eager_at_the_fp32_tolerances(built, tmp_path):
     ckpt, fp32, _, _, scene = built
-    path = tmp_path / "parity.json"
-    r = cli("parity", "--ckpt", ckpt, "--onnx", fp32, "--scene", scene, "--report", path)
-    assert r.returncode == 0, r.stdout + r.stderr
-    rep = json.loads(path.read_text())
+    _, rep = passing_parity(tmp_path, "--ckpt", ckpt, "--onnx", fp32, "--scene", scene)
     assert (rep["variant"], rep["reference"], rep["tracks_judged"]) == ("fp32", "eager torch", True)
-    for s in rep["stepwise"]["graphs"]:
-        tol = DEFAULT_TOLERANCES[(s["graph"], "feat*") if s["graph"] == "backbone" else (s["graph"], s["output"])]
-        assert (s["atol"], s["rtol"], s["ok"]) == (tol.atol, tol.rtol, True)
+    assert_stated_tolerances(rep, DEFAULT_TOLERANCES)
 
 
 def test_a_reference_that_is_not_fp32_or_not_the_same_checkpoint_is_refused(built, tmp_path):

@@ -277,8 +277,7 @@ def test_command_trains_resumes_and_refuses_bad_input(data, tmp_path):
     r = runner.invoke(main, ["train", "--data", str(data), "--out", str(tmp_path / "tampered.pt"), "--resume",
                              "--steps", "4"])
     assert r.exit_code == 2 and "Traceback" not in r.output
-    assert r.stderr == (f"error: {tmp_path / 'tampered.pt'}: train.options.balance_classes: unknown option: not "
-                        "written by this version of startrack train\n")
+    assert r.stderr == f"error: {tmp_path / 'tampered.pt'}: train.options.balance_classes: unknown field\n"
 
     for args in (["train", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.pt")],
                  ["train", "--data", str(tmp_path), "--out", str(tmp_path / "x.pt")],  # no scene.json below
