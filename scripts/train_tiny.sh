@@ -4,8 +4,9 @@
 # Not run by the tests. Resumable: run it again and each finished step is skipped, a started stage resumes.
 #
 #   data     120 training scenes (seeds 11 and 12) at the default 800x450, which the model sees resized to
-#            352x192 exactly as at inference; 4 validation scenes (seed 3000) for the threshold choice and the
-#            learning curves; 8 held-out scenes (seed 2000) scored once at the end. The demo's seed is 1000.
+#            352x192 exactly as at inference; 12 validation scenes (seed 3000) for the tracker settings (on 4,
+#            the two stage-3 seeds differed by 0.021 AMOTA); 8 held-out scenes (seed 2000) scored once at the
+#            end. The demo's seed is 1000.
 #   stage 1  detection on single frames (--clip-len 1: DETR3D needs no clips, each step costs a third), from
 #            scratch, with the dense auxiliary loss when AUX_WEIGHT > 0 (training only; not in any graph).
 #   stage 1  continued: --resume to STAGE1_RESUME_STEPS (the cosine schedule restarts from the saved state).
@@ -26,7 +27,7 @@ set -euo pipefail
 
 WORK=${WORK:-runs/tiny}
 SCENES_PER_SEED=${SCENES_PER_SEED:-60}  # training scenes from each of the seeds 11 and 12
-VAL_SCENES=${VAL_SCENES:-4}
+VAL_SCENES=${VAL_SCENES:-12}
 HELDOUT_SCENES=${HELDOUT_SCENES:-8}
 FRAMES=${FRAMES:-40}  # 0.5 s apart: 20 s, like a nuScenes scene
 LMM_SCENES=${LMM_SCENES:-20}
@@ -42,8 +43,8 @@ LMM_STEPS=${LMM_STEPS:-1500}
 STAGE3_STEPS=${STAGE3_STEPS:-300}
 STAGE3_LR=${STAGE3_LR:-1e-4}
 SEEDS=${SEEDS:-"0 1"}
-GRID=${GRID:-"0.4/0.35 0.3/0.25 0.25/0.2 0.2/0.15"}  # birth/keep pairs
-NMS_GRID=${NMS_GRID:-"0 1 2 3"}  # duplicate-suppression radii (metres) tried with each pair
+GRID=${GRID:-"0.45/0.4 0.4/0.35 0.35/0.3"}  # birth/keep pairs
+NMS_GRID=${NMS_GRID:-"0 2 3 4 5 6"}  # duplicate-suppression radii (metres) tried with each pair
 THREADS=${THREADS:-$(nproc)}
 STARTRACK=${STARTRACK:-startrack}
 PYTHON=${PYTHON:-python3}
@@ -95,20 +96,27 @@ for steps in $STAGE1B_RESUME_STEPS; do
 done
 S1="$WORK/stage1b.pt"
 
-# Thresholds: the grid on the validation split, best AMOTA wins (ties: the higher birth, then the smaller radius).
+# Tracker settings: a grid on the validation split, best AMOTA wins (ties: the higher birth, then the smaller
+# radius). grid CKPT OUT, then pick OUT: once on stage 1b (its birth/keep collect the LMM pretraining pairs), and
+# again on the final model, whose choice is what ships (a later session found that stage 3 changes the best radius).
 grid_args=()
 for pair in $GRID; do for r in $NMS_GRID; do grid_args+=(--thresholds "$pair/$r"); done; done
-[ -f "$WORK/val_grid.json" ] || $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/val" --out "$WORK/val_grid.json" \
-  --threads "$THREADS" "${grid_args[@]}" "$S1"
-read -r BIRTH KEEP NMS < <($PYTHON - "$WORK/val_grid.json" <<'EOF'
+grid() {
+  [ -f "$2" ] || $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/val" --out "$2" --threads "$THREADS" \
+    "${grid_args[@]}" "$1"
+}
+pick() {
+  $PYTHON - "$1" <<'EOF'
 import json, sys
 rows = [r for r in json.load(open(sys.argv[1])) if r["amota"] is not None]
 best = (max(rows, key=lambda r: (r["amota"], r["birth"], -r.get("nms_radius", 0.0))) if rows
         else {"birth": 0.4, "keep": 0.35})
 print(best["birth"], best["keep"], best.get("nms_radius", 0.0))
 EOF
-)
-echo "thresholds chosen on the validation split: birth $BIRTH keep $KEEP nms_radius $NMS"
+}
+grid "$S1" "$WORK/val_grid.json"
+read -r BIRTH KEEP NMS < <(pick "$WORK/val_grid.json")
+echo "stage-1b settings chosen on the validation split: birth $BIRTH keep $KEEP nms_radius $NMS"
 
 [ -f "$WORK/stage2_lmm.pt" ] || $STARTRACK train --pretrain-lmm --init "$S1" --data "$WORK/lmm_data" \
   --out "$WORK/stage2_lmm.pt" --steps "$LMM_STEPS" --lr 1e-3 --threads "$THREADS" --birth "$BIRTH" --keep "$KEEP"
@@ -123,7 +131,12 @@ for seed in $SEEDS; do
     --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --freeze track_embedding --snapshot-every "$s"
 done
 
-# The held-out split, once, at the chosen thresholds and at MUTR3D's (the same setting twice when they agree).
+first_seed=${SEEDS%% *}
+grid "$WORK/startrack_s$first_seed.step$s.pt" "$WORK/val_grid_final.json"
+read -r BIRTH KEEP NMS < <(pick "$WORK/val_grid_final.json")
+echo "shipped settings chosen on the validation split: birth $BIRTH keep $KEEP nms_radius $NMS"
+
+# The held-out split, once, at the chosen settings and at MUTR3D's (the same setting twice when they agree).
 if [ ! -f "$WORK/heldout.json" ]; then
   $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/heldout" --out "$WORK/heldout.json.partial" \
     --threads "$THREADS" --thresholds "$BIRTH/$KEEP/$NMS" --thresholds 0.4/0.35 \
@@ -131,7 +144,6 @@ if [ ! -f "$WORK/heldout.json" ]; then
   mv "$WORK/heldout.json.partial" "$WORK/heldout.json"
 fi
 
-first_seed=${SEEDS%% *}
 cp "$WORK/startrack_s$first_seed.step$s.pt" "$WORK/tiny.pt"
 $STARTRACK export --ckpt "$WORK/tiny.pt" --out "$WORK/tiny" --birth "$BIRTH" --keep "$KEEP" --nms-radius "$NMS" --force
 echo "done: $WORK/tiny.pt and $WORK/tiny (copy both to artifacts/ to ship); held-out scores in $WORK/heldout.json"
