@@ -16,7 +16,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import expit
 
 from runtime.graphs import Graphs, feature_names
 from runtime.preprocess import preprocess_frame
@@ -220,22 +219,22 @@ def threshold_flips(track_ids: np.ndarray, eager_logits: np.ndarray, onnx_logits
                     onnx_boxes: np.ndarray | None = None) -> list[str]:
     """Decisions the two decoder outputs take differently: rows [0, Q) against birth, track rows against
     keep (miss / emitted) and birth (misses reset), and with nms_radius (given the decoded boxes) the
-    duplicate decisions."""
-    se = expit(np.asarray(eager_logits, np.float64).max(axis=1))  # [N]
-    so = expit(np.asarray(onnx_logits, np.float64).max(axis=1))
+    duplicate decisions. Scores are the tracker's own (runtime.tracker.row_scores, float32), so a flip is
+    reported exactly when the two trackers decide differently."""
+    se, so = row_scores(eager_logits)[0], row_scores(onnx_logits)[0]  # [N]
     out = []
     if th.nms_radius > 0 and eager_boxes is not None and onnx_boxes is not None:
         out += _duplicate_flips(track_ids, eager_logits, onnx_logits, eager_boxes, onnx_boxes, num_queries, th)
     for q in range(num_queries):
         if (se[q] >= th.birth) != (so[q] >= th.birth):
             born = "eager" if se[q] >= th.birth else "onnx"
-            out.append(f"query {q} score {_pair(se[q], so[q])} across birth={th.birth:g} "
+            out.append(f"query {q} score {_pair(float(se[q]), float(so[q]))} across birth={th.birth:g} "
                        f"(a track is born in {born} only)")
     for j, tid in enumerate(track_ids):
         x, y = se[num_queries + j], so[num_queries + j]
         for name, value in (("keep", th.keep), ("birth", th.birth)):
             if (x >= value) != (y >= value):
-                out.append(f"track {int(tid)} score {_pair(x, y)} across {name}={value:g}")
+                out.append(f"track {int(tid)} score {_pair(float(x), float(y))} across {name}={value:g}")
     return out
 
 

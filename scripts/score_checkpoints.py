@@ -6,7 +6,13 @@ learning curves and the threshold choice of the model card (artifacts/README.md)
 
 Each checkpoint's backbone runs once per frame; every threshold pair then replays the tracker loop over those
 features (eager torch, the same loop as `startrack track`). Rows are appended to --out (JSON list), one per
-checkpoint and threshold pair, with the overall and per-class metrics."""
+checkpoint and threshold pair, with the overall and per-class metrics.
+
+An experiment, not a shipped path: `--proposals K/MIN_SCORE --aux-from TRAIN_CKPT` adds K queries initialised from
+the training-only auxiliary heatmap (startrack_model.aux_head.heatmap_proposals, read from the `train` state of
+TRAIN_CKPT, which must have trained the same backbone) after the learned detection queries. They have zero content
+and a position from the track position encoder, the form denoising trains, and the tracker treats them as detection
+rows; those scoring below MIN_SCORE on the heatmap can never start a track."""
 
 from __future__ import annotations
 
@@ -22,10 +28,12 @@ import torch
 
 from runtime.atomic_io import write_json_atomic
 from runtime.evaluate import TABLE_COLUMNS, evaluate, find_scene_dirs
+from runtime.graphs import DecoderOutput
 from runtime.preprocess import preprocess_frame
 from runtime.scene import read_scene
 from runtime.submission import write_submission
 from runtime.tracker import Tracker, TrackerThresholds
+from startrack_model.aux_head import DenseAuxHead, heatmap_proposals, load_aux_head
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint
 from startrack_model.eager_graphs import EagerGraphs
 
@@ -45,7 +53,32 @@ class CachedBackbone(EagerGraphs):
         return self.feats[self.calls - 1]
 
 
-def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Path) -> list[dict]:
+class WithProposals(CachedBackbone):
+    """CachedBackbone whose decoder also runs k heatmap proposals (see the module docstring): rows [0, Q) are the
+    learned detection queries, [Q, Q + k) the proposals, then the tracks, and config["num_queries"] says Q + k."""
+
+    def __init__(self, model, feats, aux_head: DenseAuxHead, k: int, min_score: float):
+        super().__init__(model, feats)
+        self.aux_head, self.k, self.min_score = aux_head, k, min_score
+        self.config = {**self.config, "num_queries": int(self.config["num_queries"]) + k}
+
+    def decoder(self, feats, ego_to_img, track_query, track_ref):
+        with torch.no_grad():
+            heads = self.aux_head(torch.from_numpy(feats[0]))
+        cfg = self.model.config
+        ref, score = heatmap_proposals(*heads, ego_to_img, image_hw=(cfg.image_height, cfg.image_width),
+                                       pc_range=cfg.pc_range, k=self.k, min_score=self.min_score)
+        out = super().decoder(feats, ego_to_img, np.concatenate([np.zeros((self.k, track_query.shape[1]),
+                                                                           np.float32), track_query]),
+                              np.concatenate([ref, track_ref]))
+        logits = out.logits.copy()
+        q = cfg.num_queries
+        logits[q:q + self.k][score < self.min_score] = -30.0  # a weak heatmap peak never starts a track
+        return DecoderOutput(query=out.query, ref=out.ref, logits=logits, boxes=out.boxes)
+
+
+def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Path,
+          proposals: tuple[DenseAuxHead, int, float] | None = None) -> list[dict]:
     model, _, _ = load_checkpoint(ckpt)
     graphs = EagerGraphs(model)
     per_scene = []
@@ -56,7 +89,8 @@ def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Pa
     for th in thresholds:
         paths, boxes = [], 0
         for scene, frames, feats in per_scene:
-            tracker = Tracker(CachedBackbone(model, feats), th)
+            tracker = Tracker(WithProposals(model, feats, *proposals) if proposals else CachedBackbone(model, feats),
+                              th)
             results = {fr.token: tracker.step(images, e2i, fr.ego_to_world, fr.timestamp_us, sample_token=fr.token)
                        for fr, (images, e2i) in zip(scene.frames, frames)}
             paths.append(tmp / f"{scene.name}.json")
@@ -64,6 +98,8 @@ def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Pa
             boxes += sum(map(len, results.values()))
         row = {"checkpoint": str(ckpt), "step": int(read_checkpoint(ckpt)["meta"].get("step", 0)),
                "birth": th.birth, "keep": th.keep, "nms_radius": th.nms_radius, "boxes": boxes}
+        if proposals:
+            row.update(proposals=proposals[1], proposal_min_score=proposals[2])
         if boxes:
             summary = evaluate(paths, [s.root for s in scenes])
             row.update({k: _num(summary[k]) for k in KEYS})
@@ -71,7 +107,8 @@ def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Pa
         else:
             row.update({k: None for k in KEYS})
         rows.append(row)
-        click.echo(f"{ckpt.name} step {row['step']} birth {th.birth} keep {th.keep} nms {th.nms_radius}: "
+        click.echo(f"{ckpt.name} step {row['step']} birth {th.birth} keep {th.keep} nms {th.nms_radius}"
+                   + (f" proposals {proposals[1]}/{proposals[2]}" if proposals else "") + ": "
                    + " ".join(f"{k} {row[k]}" for k in ("amota", "recall", "mota", "ids")), err=True)
     return rows
 
@@ -127,15 +164,24 @@ def plot(rows: list[dict], path: Path, label_of) -> None:
 @click.option("--threads", default=2, show_default=True)
 @click.option("--plot", "plot_path", default=None, help="Also draw AMOTA and recall against the step (PNG).")
 @click.option("--label-from-dir", is_flag=True, help="Label curves by the checkpoint's folder (one per arm).")
-def main(checkpoints, scenes, out, pairs, threads, plot_path, label_from_dir):
+@click.option("--proposals", "proposal_spec", default=None, metavar="K/MIN_SCORE",
+              help="Experiment: add K heatmap-initialised queries (needs --aux-from).")
+@click.option("--aux-from", default=None, help="Training checkpoint whose auxiliary head makes the proposals.")
+def main(checkpoints, scenes, out, pairs, threads, plot_path, label_from_dir, proposal_spec, aux_from):
     torch.set_num_threads(threads)
     thresholds = [parse_thresholds(p) for p in pairs]
+    proposals = None
+    if (proposal_spec is None) != (aux_from is None):
+        raise click.UsageError("--proposals and --aux-from go together")
+    if proposal_spec:
+        k, min_score = proposal_spec.split("/")
+        proposals = (load_aux_head(Path(aux_from)), int(k), float(min_score))
     scene_objs = [read_scene(d) for d in find_scene_dirs(scenes)]
     out_path = Path(out)
     rows = json.loads(out_path.read_text()) if out_path.exists() else []
     with tempfile.TemporaryDirectory() as tmp:
         for ckpt in checkpoints:
-            rows += score(Path(ckpt), scene_objs, thresholds, Path(tmp))
+            rows += score(Path(ckpt), scene_objs, thresholds, Path(tmp), proposals)
             write_json_atomic(out_path, rows, indent=1)
     if plot_path:
         label_of = (lambda r: Path(r["checkpoint"]).parent.name) if label_from_dir else (

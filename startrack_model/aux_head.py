@@ -10,6 +10,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from runtime.errors import InputError
+from startrack_model.checkpoint import read_checkpoint
+
 MIN_DEPTH = 0.5  # metres: centres nearer than this (or behind) the camera are not drawn
 
 
@@ -88,3 +91,43 @@ def dense_aux_loss(head: DenseAuxHead, feat: torch.Tensor, targets: dict[str, np
         loss = loss + depth_weight * torch.abs(pred_depth - torch.from_numpy(targets["log_depth"])).mean()
         loss = loss + offset_weight * torch.abs(pred_off - torch.from_numpy(targets["offset"])).mean()
     return loss
+
+
+def heatmap_proposals(heat_logits: torch.Tensor, log_depth: torch.Tensor, offset: torch.Tensor,
+                      ego_to_img: np.ndarray, *, image_hw: tuple[int, int], pc_range, k: int,
+                      min_score: float) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse of dense_targets, for query initialisation from the heatmap (two-stage, as in BEVFormer v2
+    and Far3D): the head's outputs [V, K, h, w], [V, 1, h, w], [V, 2, h, w] -> the k strongest local maxima
+    (3x3) of the class-wise highest heatmap score over all cameras, each moved back to the ego frame along its
+    camera ray at the predicted depth: ref [k, 3] normalised over pc_range (clipped inside [0, 1]) and their
+    scores [k]. Rows below min_score are still returned (a fixed k keeps the decoder's row count); callers
+    mask them out."""
+    with torch.no_grad():
+        score = torch.sigmoid(heat_logits.float()).amax(dim=1)  # [V, h, w]
+        peak = score == torch.nn.functional.max_pool2d(score[:, None], 3, 1, 1)[:, 0]
+        top = torch.topk(torch.where(peak, score, torch.zeros_like(score)).flatten(), k)
+    v_count, h, w = score.shape
+    idx, top_score = top.indices.numpy(), top.values.numpy()
+    v, row, col = idx // (h * w), (idx // w) % h, idx % w
+    depth = np.exp(log_depth.float().numpy()[v, 0, row, col].astype(np.float64))  # [k]
+    off = offset.float().numpy()[v, :, row, col].astype(np.float64)  # [k, 2]
+    (img_h, img_w) = image_hw
+    u = (col + off[:, 0]) * img_w / w
+    vv = (row + off[:, 1]) * img_h / h
+    cam = np.stack([u * depth, vv * depth, depth, np.ones_like(depth)], axis=1)  # [k, 4]
+    ego = np.einsum("kij,kj->ki", np.linalg.inv(ego_to_img.astype(np.float64))[v], cam)[:, :3]
+    lo, hi = np.asarray(pc_range[:3], np.float64), np.asarray(pc_range[3:], np.float64)
+    ref = np.clip((ego - lo) / (hi - lo), 1e-4, 1.0 - 1e-4).astype(np.float32)
+    return ref, top_score.astype(np.float32)
+
+
+def load_aux_head(path) -> DenseAuxHead:
+    """The head kept in the training state of a `startrack train --aux-weight > 0` checkpoint, in eval mode."""
+    obj = read_checkpoint(path)
+    state = obj.get("train", {}).get("aux_head")
+    if not state:
+        raise InputError(path, "train.aux_head", "missing (a full training checkpoint of a run with --aux-weight > 0)")
+    cfg = obj["config"]
+    head = DenseAuxHead(in_channels=cfg.embed_dims, num_classes=cfg.num_classes)
+    head.load_state_dict(state)
+    return head.eval()

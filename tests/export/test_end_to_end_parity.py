@@ -170,3 +170,18 @@ def test_independent_run_names_a_duplicate_decision_the_loops_take_differently(s
                          num_queries=1, thresholds=plain)
     assert [f["eager_ids"] for f in result["frames"]] == [f["onnx_ids"] for f in result["frames"]]
     assert [f["eager_ids"] for f in result["frames"]] == [["0"]] + [["0", "1"]] * 4
+
+
+def test_a_flip_is_reported_only_where_the_trackers_float32_scores_decide_differently():
+    """Two logits either side of logit(0.4) in float64 whose float32 sigmoids are the same number: both trackers
+    give birth (0.4f >= 0.4), so no flip; logits further apart do flip, and the report says which side was born."""
+    from export.parity import threshold_flips
+
+    th = TrackerThresholds(birth=0.4, keep=0.35)
+    edge = float(logit(0.4))
+    below, above = np.float32(edge - 1e-8), np.float32(np.nextafter(np.float32(edge), np.float32(1)))
+    assert below < edge < above  # float64 sigmoids: 0.3999... against 0.4000...
+    same = threshold_flips(np.zeros(0), np.array([[below]], np.float32), np.array([[above]], np.float32), 1, th)
+    assert same == []
+    apart = threshold_flips(np.zeros(0), np.array([[edge - 1e-3]], np.float32), np.array([[above]], np.float32), 1, th)
+    assert len(apart) == 1 and apart[0].startswith("query 0 score eager 0.3998") and "born in onnx only" in apart[0]

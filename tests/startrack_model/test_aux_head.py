@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 import torch
 
+from runtime.errors import InputError
 from runtime.model_config import TRACKING_CLASSES
 from small_model_setup import rig
-from startrack_model.aux_head import DenseAuxHead, centernet_focal_loss, dense_aux_loss, dense_targets
+from startrack_model.aux_head import (DenseAuxHead, centernet_focal_loss, dense_aux_loss, dense_targets,
+                                      heatmap_proposals, load_aux_head)
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint
 from startrack_model.train import TrainOptions, train
@@ -71,7 +73,32 @@ def test_the_head_lives_in_the_training_state_only(data, tmp_path):  # noqa: F81
     load_checkpoint(out)  # strict: would fail on an extra key
     snap = read_checkpoint(tmp_path / "ckpt.step1.pt")
     assert "train" not in snap and snap["meta"]["step"] == 1
+    head = load_aux_head(out)  # what the heatmap-proposal experiments read
+    assert all(torch.equal(v, obj["train"]["aux_head"][k]) for k, v in head.state_dict().items())
+    with pytest.raises(InputError, match="train.aux_head"):
+        load_aux_head(tmp_path / "ckpt.step1.pt")  # model-only: no head
     before = obj["train"]["aux_head"]
     train(data=data, out=out, options=TrainOptions(steps=3), resume=True, progress=False)
     after = read_checkpoint(out)["train"]["aux_head"]
     assert any(not torch.equal(before[k], after[k]) for k in before)  # resumed, and still training the head
+
+
+def test_proposals_from_a_perfect_head_come_back_to_the_box_centres():
+    """heatmap_proposals inverts dense_targets: a head that outputs exactly the targets gives back the centres of
+    the two cars (one per camera), and the next maximum is far weaker."""
+    e2i = rig().astype(np.float64)
+    pc_range = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    boxes = np.concatenate([car_at(10.0, 1.0, 0.5), car_at(-20.0, -2.0, -0.5)])
+    t = dense_targets(boxes, np.array([0, 2]), e2i, image_hw=(H, W), feat_hw=(8, 12), num_classes=7)
+    assert len(t["index"]) == 2
+    heat = torch.from_numpy(np.where(t["heatmap"] > 0, 20.0 * t["heatmap"] - 10.0, -20.0).astype(np.float32))
+    depth, off = torch.zeros(2, 1, 8, 12), torch.zeros(2, 2, 8, 12)
+    for (v, r, c), d, o in zip(t["index"], t["log_depth"], t["offset"]):
+        depth[v, 0, r, c], off[v, :, r, c] = float(d), torch.from_numpy(o)
+    ref, score = heatmap_proposals(heat, depth, off, e2i, image_hw=(H, W), pc_range=pc_range, k=3, min_score=0.5)
+    lo, hi = np.asarray(pc_range[:3]), np.asarray(pc_range[3:])
+    centres = ref[:2] * (hi - lo) + lo
+    found = sorted(map(tuple, np.round(centres, 3)))
+    assert found == [(-20.0, -2.0, -0.5), (10.0, 1.0, 0.5)]
+    np.testing.assert_allclose(score[:2], 1.0 / (1.0 + math.exp(-10.0)), rtol=1e-6)  # the peaks' logit of 10
+    assert score[2] < 1e-4  # the next maximum is a Gaussian tail cell, far below the min_score a caller sets
