@@ -1,4 +1,4 @@
-"""The manifest (format startrack.artifacts/4) of an export, built from what the written .onnx files declare, with
+"""The manifest (format startrack.artifacts/5) of an export, built from what the written .onnx files declare, with
 each graph's precision and what its int8 graphs were calibrated on."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The artifacts manifest (format startrack.artifacts/4, and /1 to /3 still read): reading it and verifying every
+"""The artifacts manifest (format startrack.artifacts/5, and /1 to /4 still read): reading it and verifying every
 claim it makes (graph files, hashes, config, thresholds, each graph's precision and the int8 calibration, and the
 names/dtypes/shapes of each onnxruntime session).
 
@@ -27,18 +27,21 @@ from runtime.model_config import BOX_CODE_SIZE, ModelConfig
 from runtime.tracker import TrackerThresholds
 
 FORMAT_1, FORMAT_2, FORMAT_3 = "startrack.artifacts/1", "startrack.artifacts/2", "startrack.artifacts/3"
-FORMAT_4 = "startrack.artifacts/4"
-# what export writes: /3 + the tracker's nms_radius (/3: /2 + each graph's precision and the calibration of the
-# int8 ones; /2: /1 + max_tracks)
-MANIFEST_FORMAT = FORMAT_4
-MANIFEST_FORMATS = (FORMAT_1, FORMAT_2, FORMAT_3, FORMAT_4)  # what the runtime reads
+FORMAT_4, FORMAT_5 = "startrack.artifacts/4", "startrack.artifacts/5"
+# what export writes: /4 + the tracker's score_range_scale (/4: /3 + nms_radius; /3: /2 + each graph's precision
+# and the calibration of the int8 ones; /2: /1 + max_tracks)
+MANIFEST_FORMAT = FORMAT_5
+MANIFEST_FORMATS = (FORMAT_1, FORMAT_2, FORMAT_3, FORMAT_4, FORMAT_5)  # what the runtime reads
 # The lifecycle fields each format states; a field a format lacks reads as TrackerThresholds' default (/1 had no
-# table size, /1 to /3 no duplicate suppression: MUTR3D's lifecycle, nms_radius 0).
+# table size, /1 to /3 no duplicate suppression: MUTR3D's lifecycle, nms_radius 0; /1 to /4 report the plain
+# score, score_range_scale 0).
 THRESHOLD_FIELDS = {FORMAT_1: ("birth", "keep", "max_misses"),
                     FORMAT_2: ("birth", "keep", "max_misses", "max_tracks"),
                     FORMAT_3: ("birth", "keep", "max_misses", "max_tracks"),
-                    FORMAT_4: ("birth", "keep", "max_misses", "max_tracks", "nms_radius")}
-WITH_PRECISION = (FORMAT_3, FORMAT_4)  # formats whose graphs state a precision and whose top level a calibration
+                    FORMAT_4: ("birth", "keep", "max_misses", "max_tracks", "nms_radius"),
+                    FORMAT_5: ("birth", "keep", "max_misses", "max_tracks", "nms_radius", "score_range_scale")}
+# formats whose graphs state a precision and whose top level a calibration
+WITH_PRECISION = (FORMAT_3, FORMAT_4, FORMAT_5)
 # Numeric precision of a graph's weights and activations; /1 and /2 graphs are all fp32, uncalibrated.
 PRECISIONS = ("fp32", "int8")
 CALIBRATION_METHODS = ("minmax",)  # onnxruntime.quantization's CalibrationMethod.MinMax

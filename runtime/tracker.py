@@ -24,6 +24,7 @@ from runtime.submission import MAX_BOXES_PER_FRAME
 Recorder = Callable[[str, dict, dict], None]
 MAX_TRACKS_LIMIT = 100_000  # the largest table a manifest or caller may ask for (the decoder attends over all)
 MAX_NMS_RADIUS = 100.0  # metres: beyond pc_range's extent every same-class pair would be a duplicate
+MAX_SCORE_RANGE_SCALE = 10000.0  # metres: far beyond any range a box is decoded at (the decay is then nil)
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,10 @@ class TrackerThresholds:
     # than this many metres (bird's-eye view) to a higher-scoring shown track or birth of the same class is a
     # duplicate: a track counts a miss and is not shown, a fresh query is not born.
     nms_radius: float = 0.0
+    # Range-aware confidence (not in MUTR3D; 0 turns it off): a box is written with tracking_score = its score x
+    # exp(-range / score_range_scale), range its bird's-eye distance in metres from the ego origin. No tracker
+    # decision uses it. It only ranks far boxes, which are less often right, below near ones of the same score.
+    score_range_scale: float = 0.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -71,8 +76,13 @@ class TrackerThresholds:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= MAX_NMS_RADIUS:
             raise InputError(source, "thresholds.nms_radius",
                              f"expected metres from 0 to {MAX_NMS_RADIUS:g}, got {v!r:.40}")
+        nms_radius = float(v)
+        v = get("score_range_scale")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= MAX_SCORE_RANGE_SCALE:
+            raise InputError(source, "thresholds.score_range_scale",
+                             f"expected metres from 0 to {MAX_SCORE_RANGE_SCALE:g}, got {v!r:.40}")
         return cls(birth=float(get("birth")), keep=float(get("keep")), max_misses=int(get("max_misses")),
-                   max_tracks=int(get("max_tracks")), nms_radius=float(v))
+                   max_tracks=int(get("max_tracks")), nms_radius=nms_radius, score_range_scale=float(v))
 
 
 @dataclass(frozen=True)
@@ -112,9 +122,21 @@ def decoded_to_world(box: np.ndarray, ego_to_world: np.ndarray):
     return center, np.exp(np.ascontiguousarray(box[:, 3:6])), yaw, velocity
 
 
-def submission_boxes(tracks: TrackTable, ego_to_world: np.ndarray, sample_token: str) -> list[dict]:
-    """Track rows -> nuScenes tracking submission boxes in the world frame."""
+def reported_scores(tracks: TrackTable, score_range_scale: float = 0.0) -> np.ndarray:
+    """The tracking_score written for each track row [T] float64: its score, times exp(-range / scale) when
+    score_range_scale > 0 (range: the box centre's bird's-eye distance from the ego origin, metres)."""
+    score = tracks.score.astype(np.float64)
+    if score_range_scale > 0:
+        box = tracks.box.astype(np.float64)
+        score = score * np.exp(-np.hypot(box[:, 0], box[:, 1]) / score_range_scale)
+    return score
+
+
+def submission_boxes(tracks: TrackTable, ego_to_world: np.ndarray, sample_token: str,
+                     score_range_scale: float = 0.0) -> list[dict]:
+    """Track rows -> nuScenes tracking submission boxes in the world frame (scores as reported_scores)."""
     center, size, yaw, velocity = decoded_to_world(tracks.box, ego_to_world)
+    score = reported_scores(tracks, score_range_scale)
     quat = yaw_to_quat(yaw)  # [N, 4]
     return [{"sample_token": sample_token,
              "translation": [float(x) for x in center[i]],
@@ -123,7 +145,7 @@ def submission_boxes(tracks: TrackTable, ego_to_world: np.ndarray, sample_token:
              "velocity": [float(x) for x in velocity[i]],
              "tracking_id": str(int(tracks.id[i])),
              "tracking_name": TRACKING_CLASSES[int(tracks.label[i])],
-             "tracking_score": float(tracks.score[i])}
+             "tracking_score": float(score[i])}
             for i in range(len(tracks))]
 
 
@@ -256,11 +278,12 @@ class Tracker:
         return kept[:len(track_score)], kept[len(track_score):]
 
     def emit(self, ego_to_world: np.ndarray, sample_token: str = "") -> list[dict]:
-        """Tracks scoring at least `keep` (less this frame's duplicates), highest first, at most 500, as world-frame
-        submission boxes."""
+        """Tracks scoring at least `keep` (less this frame's duplicates), highest score first, at most 500, as
+        world-frame submission boxes (their tracking_score with the range decay, if any)."""
         shown = np.flatnonzero((self.tracks.score >= self.thresholds.keep) & ~self.hidden)
         shown = shown[np.argsort(-self.tracks.score[shown], kind="stable")][:MAX_BOXES_PER_FRAME]
-        return submission_boxes(self.tracks.select(shown), ego_to_world, sample_token)
+        return submission_boxes(self.tracks.select(shown), ego_to_world, sample_token,
+                                self.thresholds.score_range_scale)
 
     def _lmm(self, query: np.ndarray, transform: np.ndarray) -> np.ndarray:
         inputs = {"query": np.ascontiguousarray(query, dtype=np.float32),

@@ -97,7 +97,8 @@ def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Pa
             write_submission(paths[-1], results)
             boxes += sum(map(len, results.values()))
         row = {"checkpoint": str(ckpt), "step": int(read_checkpoint(ckpt)["meta"].get("step", 0)),
-               "birth": th.birth, "keep": th.keep, "nms_radius": th.nms_radius, "boxes": boxes}
+               "birth": th.birth, "keep": th.keep, "nms_radius": th.nms_radius,
+               "score_range_scale": th.score_range_scale, "boxes": boxes}
         if proposals:
             row.update(proposals=proposals[1], proposal_min_score=proposals[2])
         if boxes:
@@ -107,18 +108,20 @@ def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Pa
         else:
             row.update({k: None for k in KEYS})
         rows.append(row)
-        click.echo(f"{ckpt.name} step {row['step']} birth {th.birth} keep {th.keep} nms {th.nms_radius}"
+        click.echo(f"{ckpt.name} step {row['step']} birth {th.birth} keep {th.keep} nms {th.nms_radius} "
+                   f"scale {th.score_range_scale}"
                    + (f" proposals {proposals[1]}/{proposals[2]}" if proposals else "") + ": "
                    + " ".join(f"{k} {row[k]}" for k in ("amota", "recall", "mota", "ids")), err=True)
     return rows
 
 
 def parse_thresholds(text: str) -> TrackerThresholds:
-    """"birth/keep" or "birth/keep/nms_radius" -> TrackerThresholds (its own checks)."""
+    """"birth/keep", "birth/keep/nms_radius" or "birth/keep/nms_radius/score_range_scale" -> TrackerThresholds
+    (its own checks)."""
     parts = text.split("/")
-    if len(parts) not in (2, 3):
-        raise click.BadParameter(f"expected birth/keep or birth/keep/nms_radius, got {text!r}")
-    names = ("birth", "keep", "nms_radius")[:len(parts)]
+    if len(parts) not in (2, 3, 4):
+        raise click.BadParameter(f"expected birth/keep[/nms_radius[/score_range_scale]], got {text!r}")
+    names = ("birth", "keep", "nms_radius", "score_range_scale")[:len(parts)]
     try:
         values = {n: float(v) for n, v in zip(names, parts)}
     except ValueError:
@@ -160,7 +163,7 @@ def plot(rows: list[dict], path: Path, label_of) -> None:
 @click.option("--scenes", required=True, multiple=True, help="Annotated scene directories or folders of them.")
 @click.option("--out", required=True, help="JSON list of rows; new rows are appended.")
 @click.option("--thresholds", "pairs", multiple=True, default=("0.4/0.35",), show_default=True,
-              help="birth/keep or birth/keep/nms_radius (metres), repeatable.")
+              help="birth/keep[/nms_radius[/score_range_scale]] (metres), repeatable.")
 @click.option("--threads", default=2, show_default=True)
 @click.option("--plot", "plot_path", default=None, help="Also draw AMOTA and recall against the step (PNG).")
 @click.option("--label-from-dir", is_flag=True, help="Label curves by the checkpoint's folder (one per arm).")

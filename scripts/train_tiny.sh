@@ -16,6 +16,7 @@
 #   choose   birth/keep and the duplicate-suppression radius (nms_radius, 0 = MUTR3D's lifecycle): the setting
 #            with the best AMOTA on the validation split (never the held-out one); ties go to the higher birth,
 #            then to the smaller radius, so MUTR3D's 0.4/0.35 without suppression wins when nothing scores.
+#            On the final model, then, the written score's decay with range (score_range_scale, 0 = off).
 #   stage 2  LMM pretraining (paper Sec. IV-A) on the tracks of the stage-1 model without LMM.
 #   stage 3  STAR-Track: 3-frame clips with the backbone + FPN fixed (paper), LMM and track embedding learning,
 #            the backbone features read from a cache filled on first use (the same loss as live features).
@@ -45,6 +46,7 @@ STAGE3_LR=${STAGE3_LR:-1e-4}
 SEEDS=${SEEDS:-"0 1"}
 GRID=${GRID:-"0.45/0.4 0.4/0.35 0.35/0.3"}  # birth/keep pairs
 NMS_GRID=${NMS_GRID:-"0 2 3 4 5 6"}  # duplicate-suppression radii (metres) tried with each pair
+SCALE_GRID=${SCALE_GRID:-"0 40 80 160"}  # score_range_scale (metres) tried at the chosen birth/keep/radius
 THREADS=${THREADS:-$(nproc)}
 STARTRACK=${STARTRACK:-startrack}
 PYTHON=${PYTHON:-python3}
@@ -134,16 +136,29 @@ done
 first_seed=${SEEDS%% *}
 grid "$WORK/startrack_s$first_seed.step$s.pt" "$WORK/val_grid_final.json"
 read -r BIRTH KEEP NMS < <(pick "$WORK/val_grid_final.json")
-echo "shipped settings chosen on the validation split: birth $BIRTH keep $KEEP nms_radius $NMS"
+# The score's decay with range changes no tracker decision, only the written scores, so it is chosen last, at
+# the settings above (ties go to the smaller scale; 0, the plain score, is tried first).
+scale_args=()
+for sc in $SCALE_GRID; do scale_args+=(--thresholds "$BIRTH/$KEEP/$NMS/$sc"); done
+[ -f "$WORK/val_grid_scale.json" ] || $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/val" \
+  --out "$WORK/val_grid_scale.json" --threads "$THREADS" "${scale_args[@]}" "$WORK/startrack_s$first_seed.step$s.pt"
+SCALE=$($PYTHON - "$WORK/val_grid_scale.json" <<'EOF2'
+import json, sys
+rows = [r for r in json.load(open(sys.argv[1])) if r["amota"] is not None]
+print(max(rows, key=lambda r: (r["amota"], -r["score_range_scale"]))["score_range_scale"] if rows else 0.0)
+EOF2
+)
+echo "shipped settings chosen on the validation split: birth $BIRTH keep $KEEP nms_radius $NMS score_range_scale $SCALE"
 
 # The held-out split, once, at the chosen settings and at MUTR3D's (the same setting twice when they agree).
 if [ ! -f "$WORK/heldout.json" ]; then
   $PYTHON "$HERE/score_checkpoints.py" --scenes "$WORK/heldout" --out "$WORK/heldout.json.partial" \
-    --threads "$THREADS" --thresholds "$BIRTH/$KEEP/$NMS" --thresholds 0.4/0.35 \
+    --threads "$THREADS" --thresholds "$BIRTH/$KEEP/$NMS/$SCALE" --thresholds 0.4/0.35 \
     "$WORK"/startrack_s*.step"$s".pt "$WORK"/no_lmm_s*.step"$s".pt "$WORK"/no_embedding_s*.step"$s".pt
   mv "$WORK/heldout.json.partial" "$WORK/heldout.json"
 fi
 
 cp "$WORK/startrack_s$first_seed.step$s.pt" "$WORK/tiny.pt"
-$STARTRACK export --ckpt "$WORK/tiny.pt" --out "$WORK/tiny" --birth "$BIRTH" --keep "$KEEP" --nms-radius "$NMS" --force
+$STARTRACK export --ckpt "$WORK/tiny.pt" --out "$WORK/tiny" --birth "$BIRTH" --keep "$KEEP" --nms-radius "$NMS" \
+  --score-range-scale "$SCALE" --force
 echo "done: $WORK/tiny.pt and $WORK/tiny (copy both to artifacts/ to ship); held-out scores in $WORK/heldout.json"

@@ -45,8 +45,8 @@ PATH = PathText()
 
 def check_score_options(**options) -> None:
     """Tracker thresholds given on the command line: --birth and --keep are scores in [0, 1], --max-misses
-    an integer >= 1 and --nms-radius metres in [0, 100] (None: not given). Errors name the option, not the
-    manifest field."""
+    an integer >= 1, --nms-radius metres in [0, 100] and --score-range-scale metres in [0, 10000] (None: not
+    given). Errors name the option, not the manifest field."""
     for name, value in options.items():
         if value is None:
             continue
@@ -54,11 +54,11 @@ def check_score_options(**options) -> None:
         if name == "max_misses":
             if value < 1:
                 raise InputError("<command line>", option, f"expected an integer >= 1, got {value}")
-        elif name == "nms_radius":
-            from runtime.tracker import MAX_NMS_RADIUS
+        elif name in ("nms_radius", "score_range_scale"):
+            from runtime.tracker import MAX_NMS_RADIUS, MAX_SCORE_RANGE_SCALE
 
-            if not 0.0 <= value <= MAX_NMS_RADIUS:
-                raise InputError("<command line>", option,
-                                 f"expected metres from 0 to {MAX_NMS_RADIUS:g}, got {value:g}")
+            limit = MAX_NMS_RADIUS if name == "nms_radius" else MAX_SCORE_RANGE_SCALE
+            if not 0.0 <= value <= limit:  # NaN fails too
+                raise InputError("<command line>", option, f"expected metres from 0 to {limit:g}, got {value:g}")
         elif not 0.0 <= value <= 1.0:
             raise InputError("<command line>", option, f"expected a score in [0, 1], got {value:g}")

@@ -46,12 +46,16 @@ DEFAULT_CALIBRATION_FRAMES = 32  # export.quantize.DEFAULT_CALIBRATION_FRAMES, l
               help="Consecutive misses before a track is removed, for the manifest [default: 5].")
 @click.option("--nms-radius", type=float, default=None,
               help="Duplicate-suppression radius in metres for the manifest (not in MUTR3D) [default: 0, off].")
+@click.option("--score-range-scale", type=float, default=None,
+              help="Written scores decay as exp(-range / this many metres), for the manifest [default: 0, off].")
 @user_errors
 def export(ckpt: str, out: str, precision: str, calibrate: str | None, calibration_frames: int | None, opset: int,
-           force: bool, birth: float | None, keep: float | None, max_misses: int | None, nms_radius: float | None):
+           force: bool, birth: float | None, keep: float | None, max_misses: int | None, nms_radius: float | None,
+           score_range_scale: float | None):
     """Export the four graphs (backbone, decoder, lmm, track_embedding), check each, write the manifest with
     the tracker thresholds the graphs are meant to run at."""
-    check_score_options(birth=birth, keep=keep, max_misses=max_misses, nms_radius=nms_radius)
+    check_score_options(birth=birth, keep=keep, max_misses=max_misses, nms_radius=nms_radius,
+                        score_range_scale=score_range_scale)
     if precision == "int8" and calibrate is None:
         raise InputError("<command line>", "--calibrate",
                          "--precision int8 needs calibration scenes: --calibrate SCENES_DIR")
@@ -75,7 +79,8 @@ def export(ckpt: str, out: str, precision: str, calibrate: str | None, calibrati
     from runtime.tracker import TrackerThresholds
 
     check_opset(opset)
-    given = {"birth": birth, "keep": keep, "max_misses": max_misses, "nms_radius": nms_radius}
+    given = {"birth": birth, "keep": keep, "max_misses": max_misses, "nms_radius": nms_radius,
+             "score_range_scale": score_range_scale}
     thresholds = TrackerThresholds(**{k: v for k, v in given.items() if v is not None})
     if not force:
         check_out_dir(out)  # an earlier export with files of the user's in it needs --force too
@@ -100,6 +105,8 @@ def export(ckpt: str, out: str, precision: str, calibrate: str | None, calibrati
         f", int8 {', '.join(int8)} calibrated on {len(calibration.picks)} frames of "
         f"{len(calibration.scenes)} scene{'s' if len(calibration.scenes) != 1 else ''}")
     nms = f", nms_radius {thresholds.nms_radius:g} m" if thresholds.nms_radius else ""
+    if thresholds.score_range_scale:
+        nms += f", score_range_scale {thresholds.score_range_scale:g} m"
     click.echo(f"wrote {out}: {', '.join(g['file'] for g in graphs.values())}, manifest.json "
                f"(opset {manifest['opset']}, IR {manifest['ir_version']}, config {manifest['config']['name']}, "
                f"birth {thresholds.birth}, keep {thresholds.keep}{nms}{variant})")

@@ -72,10 +72,12 @@ def _track_dir(scene_dir: str) -> tuple[str, dict]:
 @click.option("--max-misses", type=int, default=None, help="Override the manifest's max consecutive misses.")
 @click.option("--nms-radius", type=float, default=None,
               help="Override the manifest's duplicate-suppression radius in metres (0 = off).")
+@click.option("--score-range-scale", type=float, default=None,
+              help="Override the manifest's score decay with range, in metres (0 = off).")
 @user_errors
 def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: str, jobs: int, shard: str | None,
           provider: str, threads: int | None, oversubscribe: bool, birth: float | None, keep: float | None,
-          max_misses: int | None, nms_radius: float | None):
+          max_misses: int | None, nms_radius: float | None, score_range_scale: float | None):
     """Track one scene (--scene) or many (--scenes) with the ONNX graphs; thresholds come from the manifest
     unless overridden."""
     if (scene_dir is None) == (not scenes):
@@ -84,7 +86,8 @@ def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: st
         raise InputError("<command line>", "--jobs" if jobs != 1 else "--shard", "needs --scenes")
     inputs = [("--onnx", onnx_dir)] + [("--scene", d) for d in ([scene_dir] if scene_dir else scenes)]
     check_output(out, "--out", inputs=inputs)
-    check_score_options(birth=birth, keep=keep, max_misses=max_misses, nms_radius=nms_radius)
+    check_score_options(birth=birth, keep=keep, max_misses=max_misses, nms_radius=nms_radius,
+                        score_range_scale=score_range_scale)
     cores = os.cpu_count() or 1
     if threads is None:
         threads = max(1, cores // jobs) if scenes else None
@@ -93,7 +96,8 @@ def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: st
                          f"{jobs} jobs x {threads} threads exceed the {cores} cores (pass --oversubscribe to allow)")
     graphs = OrtGraphs(onnx_dir, provider=provider, threads=threads)  # verifies the artifacts before any work
     overrides = {k: v for k, v in (("birth", birth), ("keep", keep), ("max_misses", max_misses),
-                                   ("nms_radius", nms_radius)) if v is not None}
+                                   ("nms_radius", nms_radius), ("score_range_scale", score_range_scale))
+                 if v is not None}
     thresholds = TrackerThresholds.from_dict({**graphs.thresholds.to_dict(), **overrides}, source="<command line>")
     if scene_dir is not None:
         results = track_scene(graphs, read_scene(scene_dir), thresholds)

@@ -29,13 +29,18 @@ from runtime.tracker import TrackerThresholds
 @click.option("--nms-radius", type=float, default=TrackerThresholds.nms_radius, show_default=True,
               help="Duplicate suppression (not in MUTR3D; 0 = off): a same-class box centre closer than this many "
                    "metres to a higher-scoring one is hidden, and a fresh query there is not born.")
+@click.option("--score-range-scale", type=float, default=TrackerThresholds.score_range_scale, show_default=True,
+              help="Written scores decay as exp(-range / this many metres); no tracker decision uses it (0 = off).")
 @user_errors
-def track(ckpt: str, scene_dir: str, out: str, birth: float, keep: float, max_misses: int, nms_radius: float):
+def track(ckpt: str, scene_dir: str, out: str, birth: float, keep: float, max_misses: int, nms_radius: float,
+          score_range_scale: float):
     """Track one scene with the eager model and write the boxes in the world frame."""
     check_output(out, "--out", inputs=[("--ckpt", ckpt), ("--scene", scene_dir)])
-    check_score_options(birth=birth, keep=keep, max_misses=max_misses, nms_radius=nms_radius)
+    check_score_options(birth=birth, keep=keep, max_misses=max_misses, nms_radius=nms_radius,
+                        score_range_scale=score_range_scale)
     thresholds = TrackerThresholds.from_dict({"birth": birth, "keep": keep, "max_misses": max_misses,
-                                              "nms_radius": nms_radius}, source="<command line>")
+                                              "nms_radius": nms_radius, "score_range_scale": score_range_scale},
+                                             source="<command line>")
     scene = read_scene(scene_dir)  # validate the cheap input before torch starts
     if not Path(ckpt).is_file():
         raise InputError(ckpt, "file", "checkpoint not found")

@@ -1,5 +1,5 @@
 """`startrack export --precision int8 --calibrate`: the backbone in static QDQ int8, calibrated on a synthetic scene
-that is not the parity scene; the manifest (startrack.artifacts/4) records each graph's precision and the
+that is not the parity scene; the manifest (startrack.artifacts/5) records each graph's precision and the
 calibration, the runtime verifies both, and `startrack parity` compares the int8 graphs with the fp32 ONNX ones
 at the int8 bounds, while an fp32 artifact is still compared with eager at the fp32 ones."""
 
@@ -59,7 +59,7 @@ def edit(artifacts: Path, change) -> Path:
 def test_the_manifest_records_the_int8_backbone_and_its_calibration(built):
     ckpt, _, int8, calib, _ = built
     m = json.loads((int8 / "manifest.json").read_text())
-    assert m["format"] == "startrack.artifacts/4"
+    assert m["format"] == "startrack.artifacts/5"
     assert {g: e["precision"] for g, e in m["graphs"].items()} == {
         "backbone": "int8", "decoder": "fp32", "lmm": "fp32", "track_embedding": "fp32"}
     scene_dir = calib / f"synth-s{CALIBRATION_SEED}-000"
@@ -145,6 +145,7 @@ def test_a_format_2_manifest_still_reads_as_fp32_without_calibration(built, tmp_
         m["format"] = "startrack.artifacts/2"
         del m["calibration"]
         del m["thresholds"]["nms_radius"]
+        del m["thresholds"]["score_range_scale"]
         for g in m["graphs"].values():
             del g["precision"]
 

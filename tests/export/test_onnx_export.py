@@ -38,7 +38,7 @@ def spec(name, dtype, shape):
 def test_manifest_describes_every_graph(exported):
     ckpt, artifacts, m = exported
     c, v = TINY.embed_dims, TINY.num_cams
-    assert m["format"] == "startrack.artifacts/4"
+    assert m["format"] == "startrack.artifacts/5"
     assert m["calibration"] is None  # fp32: nothing calibrated
     assert list(m["graphs"]) == ["backbone", "decoder", "lmm", "track_embedding"]
     feats = [spec("feat0", "float32", [v, c, 12, 22]), spec("feat1", "float32", [v, c, 6, 11]),
@@ -61,7 +61,8 @@ def test_manifest_describes_every_graph(exported):
         assert g["sha256"] == file_sha256(artifacts / g["file"])
     assert m["config"] == TINY.to_dict()
     assert m["thresholds"] == TrackerThresholds().to_dict()
-    assert m["thresholds"] == {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 1000, "nms_radius": 0.0}
+    assert m["thresholds"] == {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 1000, "nms_radius": 0.0,
+                               "score_range_scale": 0.0}
     assert m["opset"] == 18
     assert m["ir_version"] == onnx.load(str(artifacts / "lmm.onnx")).ir_version
     assert m["versions"] == {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": ort.__version__}

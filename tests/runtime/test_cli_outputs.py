@@ -205,6 +205,12 @@ def test_threshold_errors_name_the_option(tmp_path):
                        "--nms-radius", "-1"), "<command line>: --nms-radius: expected metres from 0 to 100, got -1")
     one_line_error(run("export", "--ckpt", tmp_path / "x.pt", "--out", tmp_path / "art", "--nms-radius", "nan"),
                    "<command line>: --nms-radius: expected metres from 0 to 100, got nan")
+    for command in (["infer", "--onnx", tmp_path / "art", "--scene", tmp_path / "s", "--out", tmp_path / "t.json"],
+                    ["track", "--ckpt", tmp_path / "x.pt", "--scene", tmp_path / "s", "--out", tmp_path / "t.json"],
+                    ["export", "--ckpt", tmp_path / "x.pt", "--out", tmp_path / "art"]):
+        for bad in ("-1", "nan", "inf"):
+            one_line_error(run(*command, "--score-range-scale", bad),
+                           f"<command line>: --score-range-scale: expected metres from 0 to 10000, got {bad}")
 
 
 def test_progress_in_a_log_prints_lines_and_one_scene_is_singular(tmp_path, monkeypatch):

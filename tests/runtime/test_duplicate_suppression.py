@@ -13,7 +13,8 @@ from runtime.submission import read_submission
 from runtime.synth import write_scene
 
 SHIPPED = Path(__file__).resolve().parents[2] / "artifacts" / "tiny"
-LOW = ["--birth", "0.25", "--keep", "0.2"]
+# the plain score: the manifest's range decay would reorder the written scores this test re-sorts by
+LOW = ["--birth", "0.25", "--keep", "0.2", "--score-range-scale", "0"]
 
 
 def infer(scene, out, *args):

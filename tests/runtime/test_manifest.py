@@ -58,12 +58,14 @@ def edit_manifest(artifacts, change):
 
 
 def as_format(m: dict, fmt: str) -> dict:
-    """An export's manifest (format /4) rewritten as an older format: /1 to /3 have no nms_radius, /1 and /2 no
-    precision and no calibration (and /1 no max_tracks, which the caller removes)."""
+    """An export's manifest (format /5) rewritten as an older format: /1 to /4 have no score_range_scale, /1 to /3
+    no nms_radius, /1 and /2 no precision and no calibration (and /1 no max_tracks, which the caller removes)."""
     m["format"] = fmt
-    if fmt != "startrack.artifacts/4":
+    if fmt != "startrack.artifacts/5":
+        del m["thresholds"]["score_range_scale"]
+    if fmt not in ("startrack.artifacts/4", "startrack.artifacts/5"):
         del m["thresholds"]["nms_radius"]
-    if fmt not in ("startrack.artifacts/3", "startrack.artifacts/4"):
+    if fmt not in ("startrack.artifacts/3", "startrack.artifacts/4", "startrack.artifacts/5"):
         m.pop("calibration")
         for g in m["graphs"].values():
             g.pop("precision")
@@ -139,15 +141,17 @@ def test_a_missing_graph_file_is_refused(artifacts):
 
 
 def test_an_unknown_format_version_is_refused(artifacts):
-    edit_manifest(artifacts, lambda m: m.update(format="startrack.artifacts/5"))
+    edit_manifest(artifacts, lambda m: m.update(format="startrack.artifacts/6"))
     e = refused(artifacts)
     assert (e.file, e.field) == (str(artifacts / "manifest.json"), "format")
-    assert e.problem == ("unknown format 'startrack.artifacts/5', expected one of ['startrack.artifacts/1', "
-                         "'startrack.artifacts/2', 'startrack.artifacts/3', 'startrack.artifacts/4']")
+    assert e.problem == ("unknown format 'startrack.artifacts/6', expected one of ['startrack.artifacts/1', "
+                         "'startrack.artifacts/2', 'startrack.artifacts/3', 'startrack.artifacts/4', "
+                         "'startrack.artifacts/5']")
 
 
-@pytest.mark.parametrize("fmt", ["startrack.artifacts/2", "startrack.artifacts/3", "startrack.artifacts/4"])
-def test_formats_2_to_4_state_the_track_table_size(artifacts, fmt):
+@pytest.mark.parametrize("fmt", ["startrack.artifacts/2", "startrack.artifacts/3", "startrack.artifacts/4",
+                                 "startrack.artifacts/5"])
+def test_formats_2_to_5_state_the_track_table_size(artifacts, fmt):
     edit_manifest(artifacts, lambda m: as_format(m, fmt)["thresholds"].update(max_tracks=7))
     m = read_manifest(artifacts)
     assert m.format == fmt
@@ -166,6 +170,21 @@ def test_format_4_states_the_nms_radius_and_older_formats_read_as_mutr3d_without
     edit_manifest(artifacts, lambda m: m["thresholds"].update(nms_radius=2.5))  # not a field of /3
     e = refused(artifacts)
     assert (e.field, e.problem) == ("thresholds.nms_radius", "unknown field")
+
+
+def test_format_5_states_the_score_range_scale_and_format_4_reads_as_plain_scores_without_it(artifacts):
+    edit_manifest(artifacts, lambda m: m["thresholds"].update(score_range_scale=80))
+    assert read_manifest(artifacts).thresholds == TrackerThresholds(score_range_scale=80.0)
+    edit_manifest(artifacts, lambda m: m["thresholds"].update(score_range_scale=-80))
+    e = refused(artifacts)
+    assert (e.field, e.problem) == ("thresholds.score_range_scale", "expected metres from 0 to 10000, got -80")
+    edit_manifest(artifacts, lambda m: m["thresholds"].update(score_range_scale=2.5, nms_radius=3))
+    edit_manifest(artifacts, lambda m: as_format(m, "startrack.artifacts/4"))
+    m = read_manifest(artifacts)
+    assert m.format == "startrack.artifacts/4" and m.thresholds == TrackerThresholds(nms_radius=3.0)
+    edit_manifest(artifacts, lambda m: m["thresholds"].update(score_range_scale=2.5))  # not a field of /4
+    e = refused(artifacts)
+    assert (e.field, e.problem) == ("thresholds.score_range_scale", "unknown field")
 
 
 def test_a_format_1_manifest_is_still_read_with_the_default_table_size(artifacts):
@@ -192,6 +211,8 @@ def test_a_format_1_manifest_is_still_read_with_the_default_table_size(artifacts
     ("startrack.artifacts/3", {"birth": 0.4, "keep": 0.35, "max_misses": 5}, "thresholds.max_tracks", "missing"),
     ("startrack.artifacts/4", {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 9},
      "thresholds.nms_radius", "missing"),
+    ("startrack.artifacts/5", {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 9, "nms_radius": 0},
+     "thresholds.score_range_scale", "missing"),
 ])
 def test_thresholds_must_state_every_field_of_their_format(artifacts, fmt, thresholds, field, problem):
     edit_manifest(artifacts, lambda m: as_format(m, fmt).update(thresholds=thresholds))

@@ -158,7 +158,8 @@ def test_track_table_arrays_stay_equal_length():
 
 def test_thresholds_round_trip_and_validation():
     th = TrackerThresholds()
-    assert th.to_dict() == {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 1000, "nms_radius": 0.0}
+    assert th.to_dict() == {"birth": 0.4, "keep": 0.35, "max_misses": 5, "max_tracks": 1000, "nms_radius": 0.0,
+                            "score_range_scale": 0.0}
     assert TrackerThresholds.from_dict(th.to_dict()) == th
     assert TrackerThresholds.from_dict({"keep": 0.2}) == TrackerThresholds(keep=0.2)
     assert TrackerThresholds.from_dict({"max_tracks": 7}) == TrackerThresholds(max_tracks=7)
@@ -171,10 +172,34 @@ def test_thresholds_round_trip_and_validation():
                        ({"nms_radius": -1.0}, "thresholds.nms_radius"),
                        ({"nms_radius": 101.0}, "thresholds.nms_radius"),
                        ({"nms_radius": float("nan")}, "thresholds.nms_radius"),
-                       ({"nms_radius": True}, "thresholds.nms_radius")]:
+                       ({"nms_radius": True}, "thresholds.nms_radius"),
+                       ({"score_range_scale": -1.0}, "thresholds.score_range_scale"),
+                       ({"score_range_scale": 10_001.0}, "thresholds.score_range_scale"),
+                       ({"score_range_scale": float("inf")}, "thresholds.score_range_scale"),
+                       ({"score_range_scale": "80"}, "thresholds.score_range_scale")]:
         with pytest.raises(InputError) as e:
             TrackerThresholds.from_dict(bad)
         assert e.value.field == field
+
+
+def test_score_range_scale_decays_the_written_score_with_range_and_changes_no_decision():
+    """A car 15-25 m out at score 0.9 and a parked one 49 m out at 0.4 (birth): with a scale of 10 m the far one
+    is written at about 0.4 x e^-4.9 = 0.003, far below keep, yet both keep their ids and positions on every
+    frame."""
+    far = fake.ScriptedObject(position=(-45.0, 20.0, 0.5), velocity=(0.0, 0.0), yaw=1.0)
+    script = [{0: 0.9, 1: 0.4}] * 8
+    plain_graphs = fake.ScriptedGraphs([CAR, far], script)
+    plain = run(plain_graphs)
+    graphs = fake.ScriptedGraphs([CAR, far], script)
+    decayed = run(graphs, Tracker(graphs, TrackerThresholds(score_range_scale=10.0)))
+    assert ids(decayed) == ids(plain) == [["0", "1"]] * 8
+    for f, (boxes, plain_boxes) in enumerate(zip(decayed, plain)):
+        for obj, (box, plain_box) in enumerate(zip(boxes, plain_boxes)):
+            assert box["translation"] == plain_box["translation"]
+            centre, _, _ = graphs.object_in_ego(obj, f)
+            expected = (0.9, 0.4)[obj] * np.exp(-np.hypot(centre[0], centre[1]) / 10.0)
+            assert box["tracking_score"] == pytest.approx(expected, rel=1e-5)
+    assert decayed[0][1]["tracking_score"] < 0.01 < 0.35  # below keep, still written: no decision uses it
 
 
 CAP_WARNING = "warning: more than 5 tracks (thresholds.max_tracks); the lowest-scoring ones are dropped\n"
