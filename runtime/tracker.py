@@ -127,8 +127,9 @@ def reported_scores(tracks: TrackTable, score_range_scale: float = 0.0) -> np.nd
     score_range_scale > 0 (range: the box centre's bird's-eye distance from the ego origin, metres)."""
     score = tracks.score.astype(np.float64)
     if score_range_scale > 0:
-        box = tracks.box.astype(np.float64)
-        score = score * np.exp(-np.hypot(box[:, 0], box[:, 1]) / score_range_scale)
+        x, y = (np.ascontiguousarray(tracks.box[:, i], dtype=np.float64) for i in (0, 1))
+        # sqrt, * and + round exactly; exp gets a contiguous input (decoded_to_world): the same bytes every run
+        score = score * np.exp(-np.sqrt(x * x + y * y) / score_range_scale)
     return score
 
 
