@@ -14,6 +14,7 @@ import numpy as np
 from scipy.special import expit
 
 from runtime.errors import InputError
+from runtime.fields import key_name, printable
 from runtime.geometry import (atan2, boxes_ego_to_world, ego_motion, move_reference_points, object_motion,
                               rigid_to_9d, yaw_to_quat)
 from runtime.graphs import DecoderOutput, Graphs, feature_names
@@ -56,7 +57,7 @@ class TrackerThresholds:
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(names))
         if unknown:
-            raise InputError(source, f"thresholds.{unknown[0]}", "unknown field")
+            raise InputError(source, f"thresholds.{printable(key_name(unknown[0]))}", "unknown field")
 
         def get(name):
             return d.get(name, getattr(cls, name))

@@ -140,6 +140,18 @@ def test_a_missing_graph_file_is_refused(artifacts):
     assert (e.file, e.field) == (str(artifacts / "track_embedding.onnx"), "file")
 
 
+@pytest.mark.parametrize("section", ["config", "thresholds"])
+@pytest.mark.parametrize("key, shown", [("\x1f", '"\\u001f"'), ("a\nb", "a\\nb"), (" x", '" x"')])
+def test_an_unknown_key_is_named_on_one_printable_line(artifacts, section, key, shown):
+    """A key the user wrote is part of the field name: a control character in it is escaped, and a key that
+    starts or ends with white space (a lone control character counts) is quoted, as Fields.no_extra does. A fuzzed
+    manifest found that the config's reader did neither; the thresholds' is held to the same."""
+    edit_manifest(artifacts, lambda m: m[section].update({key: 1}))
+    e = refused(artifacts)
+    assert (e.field, e.problem) == (f"{section}.{shown}", "unknown field")
+    assert str(e).isprintable()
+
+
 def test_an_unknown_format_version_is_refused(artifacts):
     edit_manifest(artifacts, lambda m: m.update(format="startrack.artifacts/6"))
     e = refused(artifacts)
