@@ -106,6 +106,10 @@ def test_missing_unexpected_and_misshapen_keys(tmp_path):
     _refused(tmp_path / "a.pt", f"model.{key}")
     torch.save(dict(d, model=dict(d["model"], extra=torch.zeros(1))), tmp_path / "b.pt")
     _refused(tmp_path / "b.pt", "model.extra")
+    torch.save(dict(d, model=dict(d["model"], **{"x\n": torch.zeros(1)})), tmp_path / "d.pt")
+    assert str(_refused(tmp_path / "d.pt", 'model."x\\n"')).isprintable()  # a crafted key stays on one line
+    torch.save({**d, 7: 1}, tmp_path / "e.pt")  # a non-string key among the top-level ones
+    _refused(tmp_path / "e.pt", "7")
     torch.save(dict(d, model=dict(d["model"], **{key: torch.zeros(3, 3)})), tmp_path / "c.pt")
     err = _refused(tmp_path / "c.pt", f"model.{key}")
     assert "shape" in err.problem
@@ -178,7 +182,8 @@ def test_a_compressed_member_is_refused_before_torch_inflates_it(tmp_path):
 def test_meta_holds_plain_values_only(tmp_path):
     d = _good_dict()
     for meta, field in (({"a": [1, {"b": torch.ones(2)}]}, "meta.a[1].b"), ({"x": float("nan")}, "meta.x"),
-                        ({1: "int key"}, "meta"), ({"deep": _nested(40)}, None)):
+                        ({1: "int key"}, "meta"), ({"deep": _nested(40)}, None),
+                        ({"\x1b[2J": float("inf")}, "meta.\\x1b[2J")):
         torch.save(dict(d, meta=meta), tmp_path / "x.pt")
         with pytest.raises(InputError) as e:
             load_checkpoint(tmp_path / "x.pt")
