@@ -10,6 +10,7 @@ import click
 
 from runtime.atomic_io import check_path_text
 from runtime.errors import InputError
+from runtime.fields import printable
 
 
 
@@ -21,7 +22,8 @@ def user_errors(fn):
         try:
             return fn(*args, **kwargs)
         except InputError as e:
-            click.echo(f"error: {e}", err=True)
+            # a path or key of the user's may hold a newline or a control character: still one line
+            click.echo(printable(f"error: {e}"), err=True)
             sys.exit(2)
 
     return wrapper

@@ -213,6 +213,16 @@ def test_threshold_errors_name_the_option(tmp_path):
                            f"<command line>: --score-range-scale: expected metres from 0 to 10000, got {bad}")
 
 
+def test_a_path_with_a_newline_or_an_escape_sequence_still_gives_one_printable_line(tmp_path):
+    """The error names the user's path as given; its control characters are escaped, so a terminal shows one
+    line and a log parser reads one record."""
+    bad = tmp_path / "no\nsuch\x1b[2Jscene"
+    r = run("eval", "--results", tmp_path / "r.json", "--scenes", bad)
+    assert r.exit_code == 2 and r.stdout == ""
+    line = r.stderr[:-1]
+    assert r.stderr.endswith("\n") and line.isprintable() and "no\\nsuch\\x1b[2Jscene" in line, r.stderr
+
+
 def test_progress_in_a_log_prints_lines_and_one_scene_is_singular(tmp_path, monkeypatch):
     monkeypatch.setattr(runtime.progress, "LOG_SECONDS", float("inf"))  # lines by percentage only
     r = run("synth", "--out", tmp_path, "--frames", "4", *SMALL)
