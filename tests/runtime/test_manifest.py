@@ -170,33 +170,24 @@ def test_formats_2_to_5_state_the_track_table_size(artifacts, fmt):
     assert m.thresholds == TrackerThresholds(max_tracks=7)
 
 
-def test_format_4_states_the_nms_radius_and_older_formats_read_as_mutr3d_without_it(artifacts):
-    edit_manifest(artifacts, lambda m: m["thresholds"].update(nms_radius=2.5))
-    assert read_manifest(artifacts).thresholds == TrackerThresholds(nms_radius=2.5)
-    edit_manifest(artifacts, lambda m: m["thresholds"].update(nms_radius=-1))
+@pytest.mark.parametrize("field, value, bad, limit, older", [
+    ("nms_radius", 2.5, -1, 100, "startrack.artifacts/3"),  # /3 runs MUTR3D's lifecycle, radius 0
+    ("score_range_scale", 80, -80, 10000, "startrack.artifacts/4"),  # /4 writes the plain score, scale 0
+])
+def test_a_newer_field_is_stated_checked_and_absent_from_the_format_before(artifacts, field, value, bad, limit,
+                                                                          older):
+    edit_manifest(artifacts, lambda m: m["thresholds"].update({field: value}))
+    assert read_manifest(artifacts).thresholds == TrackerThresholds(**{field: float(value)})
+    edit_manifest(artifacts, lambda m: m["thresholds"].update({field: bad}))
     e = refused(artifacts)
-    assert (e.field, e.problem) == ("thresholds.nms_radius", "expected metres from 0 to 100, got -1")
-    edit_manifest(artifacts, lambda m: as_format(m, "startrack.artifacts/3"))
+    assert (e.field, e.problem) == (f"thresholds.{field}", f"expected metres from 0 to {limit}, got {bad}")
+    edit_manifest(artifacts, lambda m: m["thresholds"].update({field: value}))
+    edit_manifest(artifacts, lambda m: as_format(m, older))
     m = read_manifest(artifacts)
-    assert m.format == "startrack.artifacts/3" and m.thresholds.nms_radius == 0.0
-    edit_manifest(artifacts, lambda m: m["thresholds"].update(nms_radius=2.5))  # not a field of /3
+    assert m.format == older and getattr(m.thresholds, field) == 0.0 and m.thresholds == TrackerThresholds()
+    edit_manifest(artifacts, lambda m: m["thresholds"].update({field: value}))  # not a field of the older format
     e = refused(artifacts)
-    assert (e.field, e.problem) == ("thresholds.nms_radius", "unknown field")
-
-
-def test_format_5_states_the_score_range_scale_and_format_4_reads_as_plain_scores_without_it(artifacts):
-    edit_manifest(artifacts, lambda m: m["thresholds"].update(score_range_scale=80))
-    assert read_manifest(artifacts).thresholds == TrackerThresholds(score_range_scale=80.0)
-    edit_manifest(artifacts, lambda m: m["thresholds"].update(score_range_scale=-80))
-    e = refused(artifacts)
-    assert (e.field, e.problem) == ("thresholds.score_range_scale", "expected metres from 0 to 10000, got -80")
-    edit_manifest(artifacts, lambda m: m["thresholds"].update(score_range_scale=2.5, nms_radius=3))
-    edit_manifest(artifacts, lambda m: as_format(m, "startrack.artifacts/4"))
-    m = read_manifest(artifacts)
-    assert m.format == "startrack.artifacts/4" and m.thresholds == TrackerThresholds(nms_radius=3.0)
-    edit_manifest(artifacts, lambda m: m["thresholds"].update(score_range_scale=2.5))  # not a field of /4
-    e = refused(artifacts)
-    assert (e.field, e.problem) == ("thresholds.score_range_scale", "unknown field")
+    assert (e.field, e.problem) == (f"thresholds.{field}", "unknown field")
 
 
 def test_a_format_1_manifest_is_still_read_with_the_default_table_size(artifacts):
