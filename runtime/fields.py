@@ -103,6 +103,11 @@ def key_name(key: str) -> str:
     return key if key and key.strip() == key else json.dumps(key, ensure_ascii=False)
 
 
+def key_field(key) -> str:
+    """A key read from a file (any type) as part of a field name: key_name's quoting, then printable."""
+    return printable(key_name(str(key)))
+
+
 def printable(s: str) -> str:
     """s with every character that would break the one-line message (a newline, a control character, a lone
     surrogate) written as its escape: field names hold the user's keys."""

@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass
 
 from runtime.errors import InputError
-from runtime.fields import key_name, printable
+from runtime.fields import key_field
 
 TRACKING_CLASSES = ("car", "truck", "bus", "trailer", "motorcycle", "bicycle", "pedestrian")
 CAMERA_NAMES = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -49,7 +49,7 @@ class ModelConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
-            raise InputError(source, f"config.{printable(key_name(unknown[0]))}", "unknown field")
+            raise InputError(source, f"config.{key_field(unknown[0])}", "unknown field")
         missing = sorted(f.name for f in dataclasses.fields(cls)
                          if f.name not in d and f.default is dataclasses.MISSING)
         if missing:

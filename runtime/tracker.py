@@ -14,7 +14,7 @@ import numpy as np
 from scipy.special import expit
 
 from runtime.errors import InputError
-from runtime.fields import key_name, printable
+from runtime.fields import key_field
 from runtime.geometry import (atan2, boxes_ego_to_world, ego_motion, move_reference_points, object_motion,
                               rigid_to_9d, yaw_to_quat)
 from runtime.graphs import DecoderOutput, Graphs, feature_names
@@ -57,7 +57,7 @@ class TrackerThresholds:
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(names))
         if unknown:
-            raise InputError(source, f"thresholds.{printable(key_name(unknown[0]))}", "unknown field")
+            raise InputError(source, f"thresholds.{key_field(unknown[0])}", "unknown field")
 
         def get(name):
             return d.get(name, getattr(cls, name))
@@ -73,17 +73,15 @@ class TrackerThresholds:
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_TRACKS_LIMIT:
             raise InputError(source, "thresholds.max_tracks",
                              f"expected an integer from 1 to {MAX_TRACKS_LIMIT}, got {v!r:.40}")
-        v = get("nms_radius")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= MAX_NMS_RADIUS:
-            raise InputError(source, "thresholds.nms_radius",
-                             f"expected metres from 0 to {MAX_NMS_RADIUS:g}, got {v!r:.40}")
-        nms_radius = float(v)
-        v = get("score_range_scale")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= MAX_SCORE_RANGE_SCALE:
-            raise InputError(source, "thresholds.score_range_scale",
-                             f"expected metres from 0 to {MAX_SCORE_RANGE_SCALE:g}, got {v!r:.40}")
+        def metres(name, limit):
+            v = get(name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= limit:
+                raise InputError(source, f"thresholds.{name}", f"expected metres from 0 to {limit:g}, got {v!r:.40}")
+            return float(v)
+
         return cls(birth=float(get("birth")), keep=float(get("keep")), max_misses=int(get("max_misses")),
-                   max_tracks=int(get("max_tracks")), nms_radius=nms_radius, score_range_scale=float(v))
+                   max_tracks=int(get("max_tracks")), nms_radius=metres("nms_radius", MAX_NMS_RADIUS),
+                   score_range_scale=metres("score_range_scale", MAX_SCORE_RANGE_SCALE))
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,9 @@ import torch
 from torch import nn
 
 from runtime.errors import InputError
+from runtime.geometry import normalize_points
 from startrack_model.checkpoint import read_checkpoint
+from startrack_model.denoising import REF_EPS
 
 MIN_DEPTH = 0.5  # metres: centres nearer than this (or behind) the camera are not drawn
 
@@ -116,8 +118,7 @@ def heatmap_proposals(heat_logits: torch.Tensor, log_depth: torch.Tensor, offset
     vv = (row + off[:, 1]) * img_h / h
     cam = np.stack([u * depth, vv * depth, depth, np.ones_like(depth)], axis=1)  # [k, 4]
     ego = np.einsum("kij,kj->ki", np.linalg.inv(ego_to_img.astype(np.float64))[v], cam)[:, :3]
-    lo, hi = np.asarray(pc_range[:3], np.float64), np.asarray(pc_range[3:], np.float64)
-    ref = np.clip((ego - lo) / (hi - lo), 1e-4, 1.0 - 1e-4).astype(np.float32)
+    ref = np.clip(normalize_points(ego, pc_range), REF_EPS, 1.0 - REF_EPS).astype(np.float32)  # as denoising's
     return ref, top_score.astype(np.float32)
 
 

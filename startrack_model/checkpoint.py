@@ -12,7 +12,7 @@ import torch
 
 from runtime.atomic_io import write_bytes_atomic
 from runtime.errors import InputError
-from runtime.fields import file_sha256, key_name, printable
+from runtime.fields import file_sha256, key_field
 from runtime.model_config import ModelConfig
 from startrack_model.builder import build_model
 from startrack_model.model import StarTrack
@@ -80,11 +80,6 @@ def _tensor_bytes(obj) -> int:
     return total
 
 
-def _key(key) -> str:
-    """A key from the file as part of a field name: on one printable line, quoted when blank-edged."""
-    return printable(key_name(str(key)))
-
-
 def _check_meta(path: Path, value, field: str = "meta", depth: int = 0) -> None:
     """meta holds JSON-like values only: str keys, str, bool, int, finite float, None, lists and mappings."""
     if depth > MAX_META_DEPTH:
@@ -93,7 +88,7 @@ def _check_meta(path: Path, value, field: str = "meta", depth: int = 0) -> None:
         for k, v in value.items():
             if not isinstance(k, str):
                 raise InputError(path, field, f"key {k!r} is not a string")
-            _check_meta(path, v, f"{field}.{_key(k)}", depth + 1)
+            _check_meta(path, v, f"{field}.{key_field(k)}", depth + 1)
     elif isinstance(value, (list, tuple)):
         for i, v in enumerate(value):
             _check_meta(path, v, f"{field}[{i}]", depth + 1)
@@ -124,7 +119,7 @@ def read_checkpoint(path: str | Path) -> dict:
         raise InputError(path, missing[0], "missing")
     unknown = sorted(set(obj) - _KEYS - _OPTIONAL_KEYS, key=str)  # a crafted pickle may hold non-str keys
     if unknown:
-        raise InputError(path, _key(unknown[0]), "unknown field")
+        raise InputError(path, key_field(unknown[0]), "unknown field")
     if not isinstance(obj["meta"], dict):
         raise InputError(path, "meta", "expected a mapping")
     _check_meta(path, obj["meta"])
@@ -153,7 +148,7 @@ def _check_state(path: Path, cfg: ModelConfig, state: dict) -> None:
     for key in sorted(expected.keys() - state.keys()):
         raise InputError(path, f"model.{key}", "missing")
     for key in sorted(state.keys() - expected.keys()):
-        raise InputError(path, f"model.{_key(key)}", "unexpected key for this config")
+        raise InputError(path, f"model.{key_field(key)}", "unexpected key for this config")
     for key, ref in expected.items():
         got = state[key]
         if got.shape != ref.shape:
