@@ -19,7 +19,9 @@
 #            On the final model, then, the written score's decay with range (score_range_scale, 0 = off).
 #   stage 2  LMM pretraining (paper Sec. IV-A) on the tracks of the stage-1 model without LMM.
 #   stage 3  STAR-Track: 3-frame clips with the backbone + FPN fixed (paper), LMM and track embedding learning,
-#            the backbone features read from a cache filled on first use (the same loss as live features).
+#            the backbone features read from a cache filled on first use (the same loss as live features). Each
+#            carried track is left out of the next frame with probability TRACK_DROP, so the detection queries
+#            keep learning to find tracked objects (at MUTR3D's 0.1 a longer stage 3 stops births).
 #   ablate   the same stage 3 without the LMM (kept at its exact identity) and without the track embedding
 #            (kept at its exact identity), over SEEDS, scored on the held-out split.
 #
@@ -41,7 +43,8 @@ STAGE1B_LR=${STAGE1B_LR:-2e-4}
 DN_QUERIES=${DN_QUERIES:-100}
 AUX_WEIGHT=${AUX_WEIGHT:-1.0}
 LMM_STEPS=${LMM_STEPS:-1500}
-STAGE3_STEPS=${STAGE3_STEPS:-300}
+STAGE3_STEPS=${STAGE3_STEPS:-1200}
+TRACK_DROP=${TRACK_DROP:-0.5}
 STAGE3_LR=${STAGE3_LR:-1e-4}
 SEEDS=${SEEDS:-"0 1"}
 GRID=${GRID:-"0.45/0.4 0.4/0.35 0.35/0.3"}  # birth/keep pairs
@@ -125,11 +128,11 @@ echo "stage-1b settings chosen on the validation split: birth $BIRTH keep $KEEP 
 
 s=$STAGE3_STEPS  # each stage-3 run also keeps a model-only copy NAME.step$s.pt of its end
 for seed in $SEEDS; do
-  train_stage "$WORK/startrack_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" \
+  train_stage "$WORK/startrack_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" --track-drop "$TRACK_DROP" \
     --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --snapshot-every "$s"
-  train_stage "$WORK/no_lmm_s$seed.pt" "$s" --init "$S1" --lr "$STAGE3_LR" \
+  train_stage "$WORK/no_lmm_s$seed.pt" "$s" --init "$S1" --lr "$STAGE3_LR" --track-drop "$TRACK_DROP" \
     --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --freeze lmm --snapshot-every "$s"
-  train_stage "$WORK/no_embedding_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" \
+  train_stage "$WORK/no_embedding_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" --track-drop "$TRACK_DROP" \
     --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --freeze track_embedding --snapshot-every "$s"
 done
 

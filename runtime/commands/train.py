@@ -37,6 +37,9 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
 @click.option("--dn-queries", default=0, show_default=True, type=int,
               help="Denoising queries a frame (DN-DETR: noised ground-truth centres in groups of one per object, "
                    "masked from the matching queries); 0 turns them off. Training only, never in a graph.")
+@click.option("--track-drop", default=0.1, show_default=True, type=float,
+              help="Probability that a track is left out of the next frame of a training clip (MOTR's track query "
+                   "erasing), so the detection queries also learn objects that are already tracked; in [0, 1).")
 @click.option("--feature-cache", default=None, type=PATH,
               help="Directory of a backbone feature cache, made on first use (needs --freeze backbone): each frame's "
                    "FPN features are computed once and read back by later steps and runs on the same backbone.")
@@ -49,8 +52,8 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
 @user_errors
 def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, resume: bool, steps: int,
           lr: float | None, clip_len: int, seed: int, threads: int | None, bf16: bool, freeze: tuple[str, ...],
-          save_every: int, aux_weight: float, snapshot_every: int, dn_queries: int, feature_cache: str | None,
-          birth: float, keep: float, pretrain_lmm: bool):
+          save_every: int, aux_weight: float, snapshot_every: int, dn_queries: int, track_drop: float,
+          feature_cache: str | None, birth: float, keep: float, pretrain_lmm: bool):
     """Train a STAR-Track checkpoint (MUTR3D clip training), or pretrain its latent motion model."""
     lr = lr if lr is not None else (1e-3 if pretrain_lmm else 2e-4)
     checks = [("--steps", steps >= 1, f"must be >= 1, got {steps}"),
@@ -62,6 +65,7 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
               ("--aux-weight", aux_weight >= 0, f"must be >= 0, got {aux_weight}"),
               ("--snapshot-every", snapshot_every >= 0, f"must be >= 0, got {snapshot_every}"),
               ("--dn-queries", dn_queries >= 0, f"must be >= 0, got {dn_queries}"),
+              ("--track-drop", 0 <= track_drop < 1, f"must be in [0, 1), got {track_drop}"),
               ("--init", not (resume and init_ckpt), "cannot be combined with --resume"),
               ("--pretrain-lmm", not pretrain_lmm or (init_ckpt and not resume),
                "needs --init (a trained checkpoint) and no --resume")]
@@ -95,7 +99,7 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
         cfg = preset("tiny")
     options = TrainOptions(steps=steps, lr=lr, clip_len=clip_len, seed=seed, bf16=bf16, save_every=save_every,
                            freeze=tuple(freeze), aux_weight=aux_weight, snapshot_every=snapshot_every,
-                           dn_queries=dn_queries, feature_cache=feature_cache)
+                           dn_queries=dn_queries, p_drop=track_drop, feature_cache=feature_cache)
     result = run_train(data=data, out=out, options=options, config=cfg, init=init_ckpt, resume=resume)
     if result.losses:
         click.echo(f"wrote {out}: step {result.step}, last loss {result.losses[-1]:.4f}")

@@ -11,6 +11,7 @@ import torch
 from click.testing import CliRunner
 
 from runtime.cli import main
+from runtime.commands.train import train as train_command
 from runtime.geometry import make_transform, yaw_to_matrix
 from runtime.preprocess import preprocess_frame
 from runtime.scene import read_scene
@@ -263,12 +264,14 @@ def test_command_trains_resumes_and_refuses_bad_input(data, tmp_path):
     save_checkpoint(tmp_path / "init.pt", build_model(SIX_CAMS), SIX_CAMS)
     out = str(tmp_path / "out.pt")
     base = ["train", "--data", str(data), "--init", str(tmp_path / "init.pt"), "--out", out, "--threads", "1"]
-    r = runner.invoke(main, base + ["--steps", "2", "--no-bf16"])
+    r = runner.invoke(main, base + ["--steps", "2", "--no-bf16", "--track-drop", "0.25"])
     assert r.exit_code == 0, r.output
     assert "step 2" in r.stdout and "train" in r.stderr  # the progress bar is on stderr
+    assert read_checkpoint(out)["train"]["options"]["p_drop"] == 0.25
     r = runner.invoke(main, ["train", "--data", str(data), "--out", out, "--resume", "--steps", "3"])
     assert r.exit_code == 0, r.output
     assert read_checkpoint(out)["train"]["step"] == 3
+    assert read_checkpoint(out)["train"]["options"]["p_drop"] == 0.25  # a resume keeps the run's options
     tampered = torch.load(out, weights_only=True)
     tampered["train"]["options"]["balance_classes"] = True  # an option this version does not have
     buf = io.BytesIO()
@@ -288,6 +291,18 @@ def test_command_trains_resumes_and_refuses_bad_input(data, tmp_path):
         assert r.exit_code == 2, (args, r.output)
         assert r.stderr.count("\n") == 1 and "Traceback" not in r.output, r.output
     assert not (tmp_path / "x.pt").exists()
+    for value in ("1", "-0.1", "nan"):
+        r = runner.invoke(main, ["train", "--data", str(data), "--out", str(tmp_path / "x.pt"), "--track-drop",
+                                 value])
+        assert r.exit_code == 2
+        assert r.stderr == f"error: <command line>: --track-drop: must be in [0, 1), got {float(value)}\n"
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_track_drop_default_is_the_training_default():
+    """The command line (which must not import torch to parse) states the same default as TrainOptions."""
+    default = next(p.default for p in train_command.params if p.name == "track_drop")
+    assert default == TrainOptions().p_drop == 0.1
 
 
 def test_lmm_pretraining_lowers_its_mse_and_touches_nothing_else(data):
