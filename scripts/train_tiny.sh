@@ -128,12 +128,11 @@ echo "stage-1b settings chosen on the validation split: birth $BIRTH keep $KEEP 
 
 s=$STAGE3_STEPS  # each stage-3 run also keeps a model-only copy NAME.step$s.pt of its end
 for seed in $SEEDS; do
-  train_stage "$WORK/startrack_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" --track-drop "$TRACK_DROP" \
-    --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --snapshot-every "$s"
-  train_stage "$WORK/no_lmm_s$seed.pt" "$s" --init "$S1" --lr "$STAGE3_LR" --track-drop "$TRACK_DROP" \
-    --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --freeze lmm --snapshot-every "$s"
-  train_stage "$WORK/no_embedding_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" --lr "$STAGE3_LR" --track-drop "$TRACK_DROP" \
-    --seed "$seed" --freeze backbone --feature-cache "$WORK/feature_cache" --freeze track_embedding --snapshot-every "$s"
+  stage3=(--lr "$STAGE3_LR" --track-drop "$TRACK_DROP" --seed "$seed" --freeze backbone
+          --feature-cache "$WORK/feature_cache" --snapshot-every "$s")  # the same for the three arms
+  train_stage "$WORK/startrack_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" "${stage3[@]}"
+  train_stage "$WORK/no_lmm_s$seed.pt" "$s" --init "$S1" "${stage3[@]}" --freeze lmm
+  train_stage "$WORK/no_embedding_s$seed.pt" "$s" --init "$WORK/stage2_lmm.pt" "${stage3[@]}" --freeze track_embedding
 done
 
 first_seed=${SEEDS%% *}
