@@ -2,6 +2,8 @@
 # The run behind the shipped tiny model (artifacts/tiny.pt, artifacts/tiny/): synthetic data, the paper's training
 # stages, the tracker thresholds chosen on a validation split, the ablation, export, and held-out scores.
 # Not run by the tests. Resumable: run it again and each finished step is skipped, a started stage resumes.
+# A finished step is known by its output file alone, so to redo a stage with other options, move its
+# outputs and those of every later step aside (or use a new WORK); the script does not compare options.
 #
 #   data     120 training scenes (seeds 11 and 12) at the default 800x450, which the model sees resized to
 #            352x192 exactly as at inference; 12 validation scenes (seed 3000) for the tracker settings (on 4,
