@@ -27,7 +27,8 @@
 #   ablate   the same stage 3 without the LMM (kept at its exact identity) and without the track embedding
 #            (kept at its exact identity), over SEEDS, scored on the held-out split.
 #
-# Times on 2 cores (Xeon with AMX, bf16): see artifacts/README.md.
+# Times on 2 cores (Xeon with AMX, bf16): see artifacts/README.md. Where bfloat16 is not native (AVX2 only),
+# startrack train runs float32, and the script is estimated there at about 6.5 h (the same file).
 set -euo pipefail
 
 WORK=${WORK:-runs/tiny}

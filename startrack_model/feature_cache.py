@@ -5,8 +5,8 @@ as their 16-bit bits in one memory-mapped file per FPN level; later steps, and l
 read them instead of decoding six JPEGs and running the backbone.
 
 A cache belongs to one backbone and one list of frames: its fingerprint (the backbone, FPN and normaliser
-tensors, the model config, the scenes and their frame tokens) is written beside it, and a cache made for
-anything else is refused. A frame's flag is set only after its features are written, so a run that stops
+tensors, the model config, the scenes and their frame tokens) and the autocast it was filled under (bfloat16 or
+float32, as the run computes) are written beside it, and a cache made for anything else is refused. A frame's flag is set only after its features are written, so a run that stops
 half-way leaves nothing that is read as valid; runs that share a cache write the same bytes. The empty cache
 is made beside its directory and renamed into place, so runs that start together agree on one.
 """
@@ -25,7 +25,8 @@ import torch
 from runtime.atomic_io import write_json_atomic
 from runtime.errors import InputError
 
-CACHE_FORMAT = "startrack.feature_cache/1"
+CACHE_FORMAT = "startrack.feature_cache/2"  # /1 lacks "autocast" (one version of startrack wrote it); still read
+CACHE_FORMAT_1 = "startrack.feature_cache/1"
 INFO_FILE = "cache.json"
 FEATURE_GROUPS = ("normalizer", "backbone", "fpn")
 DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16}
@@ -54,7 +55,8 @@ class FeatureCache:
         self.autocast = autocast
         self.shapes = feature_shapes(model)
         fingerprint = backbone_fingerprint(model, frames, dtype)
-        info = {"format": CACHE_FORMAT, "fingerprint": fingerprint, "dtype": dtype, "frames": len(frames),
+        info = {"format": CACHE_FORMAT, "fingerprint": fingerprint, "dtype": dtype,
+                "autocast": "bfloat16" if autocast else "float32", "frames": len(frames),
                 "shapes": [list(s) for s in self.shapes]}
         info_path = self.root / INFO_FILE
         if not info_path.exists():
@@ -63,8 +65,16 @@ class FeatureCache:
             found = json.loads(info_path.read_text())
         except (OSError, ValueError) as e:
             raise InputError(info_path, "file", f"unreadable: {e}") from None
-        if not isinstance(found, dict) or found.get("format") != CACHE_FORMAT:
+        if not isinstance(found, dict) or found.get("format") not in (CACHE_FORMAT, CACHE_FORMAT_1):
             raise InputError(info_path, "format", f"expected {CACHE_FORMAT!r}")
+        if found["format"] == CACHE_FORMAT_1:  # filled under an autocast it does not record: any run reads it
+            info = {k: v for k, v in dict(info, format=CACHE_FORMAT_1).items() if k != "autocast"}
+        elif (found.get("autocast") in ("bfloat16", "float32") and found["autocast"] != info["autocast"]
+              and {**found, "autocast": info["autocast"]} == info):
+            raise InputError(info_path, "autocast", f"the cache was filled under {found['autocast']}, this run "
+                                                    f"computes in {info['autocast']}; pass "
+                                                    f"{'--bf16' if found['autocast'] == 'bfloat16' else '--no-bf16'}"
+                                                    " or use a new --feature-cache directory")
         if found != info:
             raise InputError(info_path, "fingerprint", "the cache was made for another backbone, config or set of "
                                                        "frames; use a new --feature-cache directory")

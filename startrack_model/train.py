@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+import click
 import numpy as np
 import torch
 from torch import nn
@@ -48,7 +49,9 @@ class TrainOptions:
     grad_clip: float = 35.0
     clip_len: int = 3
     seed: int = 0
-    bf16: bool = True
+    # bfloat16 autocast; None = on where the device computes it natively (native_bf16), resolved when the run
+    # starts or resumes, so a checkpoint always records what its steps used.
+    bf16: bool | None = None
     p_drop: float = 0.1  # each carried track is dropped with this probability (its object is then re-matched)
     p_fp: float = 0.3  # each carried track adds, with this probability, a false-positive track next to it
     save_every: int = 200
@@ -76,6 +79,21 @@ class TrainOptions:
     @property
     def warmup(self) -> int:
         return min(self.warmup_steps, self.steps // 10)
+
+
+def native_bf16(device: torch.device) -> tuple[bool, str]:
+    """(whether bfloat16 autocast is the fast choice on device, why). A GPU that supports it, or a CPU with AMX or
+    AVX512-BF16, computes it natively. Elsewhere torch emulates it: on a 2-core AMD EPYC with AVX2 only, a
+    single-frame step of the tiny preset took 6.0 s in bfloat16 against 0.67 s in float32."""
+    if device.type == "cuda":
+        ok = torch.cuda.is_bf16_supported()
+        return ok, "the GPU supports bfloat16" if ok else "the GPU has no bfloat16"
+    if torch.cpu._is_amx_tile_supported():
+        return True, "the CPU has AMX"
+    if torch.cpu._is_avx512_bf16_supported():
+        return True, "the CPU has AVX512-BF16"
+    return False, (f"the CPU has no AMX or AVX512-BF16 ({torch.backends.cpu.get_cpu_capability()}), where bfloat16 is "
+                   "emulated and several times slower")
 
 
 def lr_factor(step: int, *, steps: int, warmup: int, min_ratio: float, warmup_ratio: float = 1.0 / 3.0) -> float:
@@ -322,7 +340,8 @@ def _start(out: Path, config: ModelConfig | None, init: str | None, options: Tra
         saved = _saved_options(out, state.get("options"))
         if options.steps < state["step"]:
             raise InputError("<command line>", "--steps", f"{options.steps} is below the saved step {state['step']}")
-        return model, dataclasses.replace(saved, steps=options.steps), state
+        # The precision belongs to the machine, not the run: --bf16/--no-bf16 or this machine's choice.
+        return model, dataclasses.replace(saved, steps=options.steps, bf16=options.bf16), state
     if out.exists():
         raise InputError(out, "--out", "exists; pass --resume to continue it, or choose another path")
     if init is not None:
@@ -351,8 +370,10 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
         raise InputError("<command line>", "--feature-cache", "needs --freeze backbone (cached features are fixed)")
     cfg = model.config
     dataset = ClipDataset(scenes, cfg, options.clip_len)
+    saved_bf16 = state["options"].get("bf16") if state is not None else None
     dist = setup_distributed()
     try:
+        options = _resolve_bf16(options, dist, saved_bf16, progress)
         aux_head = None
         if options.aux_weight > 0:
             torch.manual_seed(options.seed + 1)
@@ -402,6 +423,19 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
     finally:
         if torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
+
+
+def _resolve_bf16(options: TrainOptions, dist, saved: bool | None, progress: bool) -> TrainOptions:
+    """options with bf16 decided (native_bf16 when None); says on stderr which precision the steps use."""
+    if options.bf16 is None:
+        on, why = native_bf16(dist.device)
+        options = dataclasses.replace(options, bf16=on)
+    else:
+        why = "--bf16" if options.bf16 else "--no-bf16"
+    if progress and dist.main:
+        changed = f"; the run was saved with it {'on' if saved else 'off'}" if saved not in (None, options.bf16) else ""
+        click.echo(f"train: bfloat16 autocast {'on' if options.bf16 else 'off'} ({why}){changed}", err=True)
+    return options
 
 
 def _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress):

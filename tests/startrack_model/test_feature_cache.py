@@ -16,7 +16,7 @@ from small_model_setup import randomize
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, save_checkpoint
 from startrack_model.clip_dataset import ClipDataset
-from startrack_model.feature_cache import INFO_FILE, FeatureCache
+from startrack_model.feature_cache import CACHE_FORMAT, CACHE_FORMAT_1, INFO_FILE, FeatureCache
 from startrack_model.losses import LossWeights
 from startrack_model.matcher import HungarianMatcher
 from startrack_model.train import ClipLoss, TrainOptions, train
@@ -94,3 +94,27 @@ def test_a_cache_of_another_backbone_or_without_a_frozen_backbone_is_refused(dat
     assert r.exit_code == 2 and r.output.strip().splitlines() == [
         "error: <command line>: --feature-cache: needs --freeze backbone (cached features are fixed)"]
     assert not (tmp_path / "o.pt").exists() and not (tmp_path / "c2").exists()
+
+
+def test_a_cache_of_another_autocast_is_refused_and_a_format_1_cache_is_read_by_either(data, tmp_path):
+    dataset = ClipDataset([read_scene(next(data.iterdir()))], CFG, 3)
+    info_path = tmp_path / "cache" / INFO_FILE
+    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, autocast=True)
+    info = json.loads(info_path.read_text())
+    assert (info["format"], info["autocast"]) == (CACHE_FORMAT, "bfloat16")
+    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, autocast=True)  # the same run reads it
+    with pytest.raises(InputError) as e:
+        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, autocast=False)
+    assert str(e.value) == (f"{info_path}: autocast: the cache was filled under bfloat16, this run computes in "
+                            "float32; pass --bf16 or use a new --feature-cache directory")
+    with pytest.raises(InputError, match="fingerprint"):  # another backbone too: the fingerprint is the problem
+        FeatureCache(tmp_path / "cache", frozen_model(5), dataset.frame_keys, autocast=False)
+    old = {k: v for k, v in info.items() if k != "autocast"}
+    info_path.write_text(json.dumps(dict(old, format=CACHE_FORMAT_1)))
+    for autocast in (True, False):
+        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, autocast=autocast)
+    with pytest.raises(InputError, match="fingerprint"):
+        FeatureCache(tmp_path / "cache", frozen_model(5), dataset.frame_keys)
+    info_path.write_text(json.dumps(old))  # /2 without autocast: not what startrack writes
+    with pytest.raises(InputError, match="fingerprint"):
+        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys)

@@ -299,6 +299,43 @@ def test_command_trains_resumes_and_refuses_bad_input(data, tmp_path):
     assert not (tmp_path / "x.pt").exists()
 
 
+def test_native_bf16_needs_amx_or_avx512_bf16_on_a_cpu(monkeypatch):
+    cpu = torch.device("cpu")
+    for amx, avx512_bf16, expected in ((True, False, (True, "the CPU has AMX")),
+                                       (False, True, (True, "the CPU has AVX512-BF16")),
+                                       (False, False, (False, "the CPU has no AMX or AVX512-BF16 (AVX2), where "
+                                                              "bfloat16 is emulated and several times slower"))):
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+        assert train_module.native_bf16(cpu) == expected
+
+
+def test_the_precision_is_the_machines_unless_a_flag_names_it_also_on_resume(data, tmp_path, monkeypatch):
+    runner = CliRunner()
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "init.pt", build_model(SIX_CAMS), SIX_CAMS)
+    out = str(tmp_path / "out.pt")
+    native, why = train_module.native_bf16(torch.device("cpu"))
+    r = runner.invoke(main, ["train", "--data", str(data), "--init", str(tmp_path / "init.pt"), "--out", out,
+                             "--threads", "1", "--steps", "1"])
+    assert r.exit_code == 0, r.output
+    assert r.stderr.startswith(f"train: bfloat16 autocast {'on' if native else 'off'} ({why})\n")
+    assert read_checkpoint(out)["train"]["options"]["bf16"] is native
+    # Resumed on a machine of the other kind: its own precision, and a word that the run changed it.
+    monkeypatch.setattr(train_module, "native_bf16", lambda device: (not native, "the other machine"))
+    r = runner.invoke(main, ["train", "--data", str(data), "--out", out, "--resume", "--steps", "2"])
+    assert r.exit_code == 0, r.output
+    assert r.stderr.startswith(f"train: bfloat16 autocast {'off' if native else 'on'} (the other machine); the run "
+                               f"was saved with it {'on' if native else 'off'}\n")
+    assert read_checkpoint(out)["train"]["options"]["bf16"] is (not native)
+    r = runner.invoke(main, ["train", "--data", str(data), "--out", out, "--resume", "--steps", "3", "--no-bf16"])
+    assert r.exit_code == 0, r.output
+    assert r.stderr.startswith("train: bfloat16 autocast off (--no-bf16)")
+    assert read_checkpoint(out)["train"]["options"]["bf16"] is False
+    assert read_checkpoint(out)["train"]["step"] == 3
+
+
 def test_track_drop_default_is_the_training_default():
     """The command line (which must not import torch to parse) states the same default as TrainOptions."""
     default = next(p.default for p in train_command.params if p.name == "track_drop")
