@@ -6,9 +6,10 @@ read them instead of decoding six JPEGs and running the backbone.
 
 A cache belongs to one backbone and one list of frames: its fingerprint (the backbone, FPN and normaliser
 tensors, the model config, the scenes and their frame tokens) and the autocast it was filled under (bfloat16 or
-float32, as the run computes) are written beside it, and a cache made for anything else is refused. A frame's flag is set only after its features are written, so a run that stops
-half-way leaves nothing that is read as valid; runs that share a cache write the same bytes. The empty cache
-is made beside its directory and renamed into place, so runs that start together agree on one.
+float32, as the run computes) are written beside it, and a cache made for anything else is refused. A frame's
+flag is set only after its features are written, so a run that stops half-way leaves nothing that is read as
+valid; runs that share a cache write the same bytes. The empty cache is made beside its directory and renamed
+into place, so runs that start together agree on one.
 """
 
 from __future__ import annotations

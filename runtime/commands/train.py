@@ -19,14 +19,16 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
               help="Model preset (tiny or paper) to train from scratch; default tiny, or that of --init.")
 @click.option("--init", "init_ckpt", default=None, type=PATH, help="Start from this checkpoint's weights, not a fresh model.")
 @click.option("--out", required=True, type=PATH, help="Checkpoint to write (.pt).")
-@click.option("--resume", is_flag=True, help="Continue the run saved in --out (its options; --steps may grow, --bf16 may change).")
+@click.option("--resume", is_flag=True,
+              help="Continue the run saved in --out (its options; --steps may grow, --bf16 may change).")
 @click.option("--steps", default=1000, show_default=True, type=int, help="Total optimiser steps (one clip each).")
 @click.option("--lr", default=None, type=float, help="Peak learning rate [default: 2e-4; 1e-3 with --pretrain-lmm].")
 @click.option("--clip-len", default=3, show_default=True, type=int, help="Consecutive frames per training clip.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of weights, clip order and sampling.")
 @click.option("--threads", default=None, type=int, help="torch CPU threads [default: torch's choice].")
 @click.option("--bf16/--no-bf16", default=None,
-              help="bfloat16 autocast [default: on where it is native (a CPU with AMX or AVX512-BF16, or a GPU with bfloat16), off elsewhere, where it is emulated and several times slower; also on --resume].")
+              help="bfloat16 autocast [default: on where it is native (a CPU with AMX or AVX512-BF16, or a GPU "
+                   "with bfloat16), off elsewhere, where it is emulated and several times slower; also on --resume].")
 @click.option("--freeze", multiple=True, type=click.Choice(FREEZE_CHOICES),
               help="Keep a part fixed (repeatable): backbone (+FPN), lmm, track_embedding.")
 @click.option("--save-every", default=200, show_default=True, type=int, help="Write --out every this many steps.")
