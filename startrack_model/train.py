@@ -373,7 +373,7 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
     saved_bf16 = state["options"].get("bf16") if state is not None else None
     dist = setup_distributed()
     try:
-        options = _resolve_bf16(options, dist, saved_bf16, progress)
+        options, precision = _resolve_bf16(options, saved_bf16, dist.device)
         aux_head = None
         if options.aux_weight > 0:
             torch.manual_seed(options.seed + 1)
@@ -417,6 +417,8 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
                 clip_loss, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
                 find_unused_parameters=True)
         set_train_mode(model, options.freeze)
+        if progress and dist.main:  # said once everything is set up, so a refusal stays the only line
+            click.echo(precision, err=True)
         losses = _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data,
                        progress)
         return TrainResult(options.steps, losses)
@@ -425,17 +427,15 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
             torch.distributed.destroy_process_group()
 
 
-def _resolve_bf16(options: TrainOptions, dist, saved: bool | None, progress: bool) -> TrainOptions:
-    """options with bf16 decided (native_bf16 when None); says on stderr which precision the steps use."""
+def _resolve_bf16(options: TrainOptions, saved: bool | None, device: torch.device) -> tuple[TrainOptions, str]:
+    """(options with bf16 decided, native_bf16 when None; the line that says which precision the steps use)."""
     if options.bf16 is None:
-        on, why = native_bf16(dist.device)
+        on, why = native_bf16(device)
         options = dataclasses.replace(options, bf16=on)
     else:
         why = "--bf16" if options.bf16 else "--no-bf16"
-    if progress and dist.main:
-        changed = f"; the run was saved with it {'on' if saved else 'off'}" if saved not in (None, options.bf16) else ""
-        click.echo(f"train: bfloat16 autocast {'on' if options.bf16 else 'off'} ({why}){changed}", err=True)
-    return options
+    changed = f"; the run was saved with it {'on' if saved else 'off'}" if saved not in (None, options.bf16) else ""
+    return options, f"train: bfloat16 autocast {'on' if options.bf16 else 'off'} ({why}){changed}"
 
 
 def _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress):

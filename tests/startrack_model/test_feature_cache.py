@@ -118,3 +118,18 @@ def test_a_cache_of_another_autocast_is_refused_and_a_format_1_cache_is_read_by_
     info_path.write_text(json.dumps(old))  # /2 without autocast: not what startrack writes
     with pytest.raises(InputError, match="fingerprint"):
         FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys)
+
+
+def test_a_resume_in_the_other_autocast_is_one_line_naming_the_cache_and_writes_nothing(data, tmp_path):
+    init, out, cache = tmp_path / "init.pt", tmp_path / "out.pt", tmp_path / "cache"
+    save_checkpoint(init, frozen_model(), CFG)
+    runner = CliRunner()
+    r = runner.invoke(main, ["train", "--data", str(data), "--init", str(init), "--out", str(out), "--steps", "1",
+                             "--no-bf16", "--freeze", "backbone", "--feature-cache", str(cache)])
+    assert r.exit_code == 0, r.output
+    before = out.read_bytes()
+    r = runner.invoke(main, ["train", "--data", str(data), "--out", str(out), "--resume", "--steps", "2", "--bf16"])
+    assert r.exit_code == 2
+    assert r.stderr == (f"error: {cache / INFO_FILE}: autocast: the cache was filled under float32, this run "
+                        "computes in bfloat16; pass --no-bf16 or use a new --feature-cache directory\n")
+    assert out.read_bytes() == before
