@@ -27,6 +27,12 @@
 #   ablate   the same stage 3 without the LMM (kept at its exact identity) and without the track embedding
 #            (kept at its exact identity), over SEEDS, scored on the held-out split.
 #
+# A toy run that checks the whole script in about 3 minutes (a few-step model keeps no track at birth 0.4, and
+# LMM pretraining needs tracks, so its grid has a low birth):
+#   WORK=/tmp/toy SCENES_PER_SEED=1 VAL_SCENES=1 HELDOUT_SCENES=1 FRAMES=4 LMM_SCENES=1 STAGE1_STEPS=3 \
+#   STAGE1_RESUME_STEPS=4 STAGE1B_STEPS=3 STAGE1B_RESUME_STEPS=4 LMM_STEPS=3 STAGE3_STEPS=3 GRID=0.02/0.01 \
+#   NMS_GRID="0 2" SCALE_GRID="0 80" bash scripts/train_tiny.sh
+#
 # Times on 2 cores (Xeon with AMX, bf16): see artifacts/README.md. Where bfloat16 is not native (AVX2 only),
 # startrack train runs float32, and the script is estimated there at about 6.5 h (the same file).
 set -euo pipefail
