@@ -42,10 +42,11 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from flops import graph_flops, matmul_peak, repeat_seconds, torch_matmul_peak  # noqa: E402
-from runtime import preprocess  # noqa: E402
-from runtime.preprocess import preprocess_frame  # noqa: E402
-from runtime.scene import read_scene  # noqa: E402
-from runtime.tracker import Tracker  # noqa: E402
+
+from runtime.scenes.reader import read_scene  # noqa: E402
+from runtime.tracking import preprocess  # noqa: E402
+from runtime.tracking.preprocess import preprocess_frame  # noqa: E402
+from runtime.tracking.tracker import Tracker  # noqa: E402
 
 CLASS_BIAS = -1.5  # scores of the untrained model near birth/keep, so the track count T is not always 0
 BUSY_LOAD = 0.5  # a 1-minute load average above this before the start: the numbers would be someone else's too
@@ -203,8 +204,8 @@ def time_end_to_end(graphs, scene, thresholds, prefetch: bool, out_json: Path) -
     """track_scene (JPEG files in, tracks out) then the JSON; steady state from the second frame: the wall and
     the process CPU time between consecutive frames' backbone starts, and the graphs' time within them (the
     scene needs at least 4 frames)."""
-    from runtime.submission import write_submission
-    from runtime.track_scene import track_scene
+    from runtime.evaluation.submission import write_submission
+    from runtime.tracking.track_scene import track_scene
 
     timed = TimedGraphs(graphs)
     start = time.perf_counter()
@@ -233,7 +234,7 @@ def time_preprocessing(scene, config: dict) -> dict:
     its pixels differ from a full decode + INTER_AREA, which training saw)."""
     import cv2
 
-    from runtime.preprocess import camera_order, resize_image
+    from runtime.tracking.preprocess import camera_order, resize_image
 
     frames = scene.frames[1:] or scene.frames
     out = {}
@@ -272,7 +273,7 @@ def untrained(name: str, size: tuple[int, int] | None):
     """A seeded untrained model of the preset (class bias raised) and its config."""
     import torch
 
-    from runtime.model_config import preset
+    from runtime.tracking.model_config import preset
     from startrack_model.builder import build_model
 
     cfg = preset(name)
@@ -300,9 +301,9 @@ def report_preset(name: str, size, n_frames: int, threads: int, int8_dir: str | 
     import onnx
     import torch
 
-    from runtime.ort_graphs import OrtGraphs
-    from runtime.synth import write_scene
-    from runtime.tracker import TrackerThresholds
+    from runtime.artifacts.ort_graphs import OrtGraphs
+    from runtime.scenes.synth import write_scene
+    from runtime.tracking.thresholds import TrackerThresholds
     from startrack_model.eager_graphs import EagerGraphs
 
     shipped = ROOT / "artifacts" / "tiny"
@@ -464,7 +465,7 @@ def time_backend(graphs, frames) -> tuple[list[float], list[int]]:
 def bench(name: str, size: tuple[int, int] | None, n_frames: int, threads: int | None, work: Path) -> dict:
     import torch
 
-    from runtime.ort_graphs import OrtGraphs
+    from runtime.artifacts.ort_graphs import OrtGraphs
     from startrack_model.eager_graphs import EagerGraphs
 
     model, cfg = untrained(name, size)
@@ -545,7 +546,7 @@ def report(args, paper_size) -> int:
                                          args.int8, Path(tmp), peaks))
             print(format_report(results[-1:], header if len(results) == 1 else ""), flush=True)
     if args.json:
-        from runtime.atomic_io import write_json_atomic
+        from runtime.core.atomic_io import write_json_atomic
 
         write_json_atomic(args.json, {"load_average": load, "busy": bool(busy), "results": results}, indent=1)
     return 0

@@ -20,7 +20,7 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from runtime.synth import write_scene  # noqa: E402
+from runtime.scenes.synth import write_scene  # noqa: E402
 
 
 def main():

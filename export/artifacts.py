@@ -1,5 +1,5 @@
 """Checkpoint -> artifacts directory (four graphs + manifest.json), fp32 or the int8 variant (the backbone
-quantised), written as a whole directory or not at all; the runtime's own verifier (runtime.manifest.read_manifest)
+quantised), written as a whole directory or not at all; the runtime's own verifier (runtime.artifacts.manifest.read_manifest)
 must accept it before it appears under its name."""
 
 from __future__ import annotations
@@ -7,14 +7,22 @@ from __future__ import annotations
 from pathlib import Path
 
 from export.manifest_writer import build_manifest, write_manifest
-from export.onnx_export import (DEFAULT_OPSET, ExportCheckError, check_graph, check_opset, example_inputs,
-                                export_graphs, fit_ir_version)
+from export.onnx_export import (
+    DEFAULT_OPSET,
+    ExportCheckError,
+    check_graph,
+    check_opset,
+    example_inputs,
+    export_graphs,
+    fit_ir_version,
+)
 from export.quantize import QUANTIZED_GRAPHS, CalibrationSet, quantize_graph
-from runtime.atomic_io import atomic_dir
-from runtime.errors import InputError
-from runtime.graphs import GRAPH_NAMES
-from runtime.manifest import MANIFEST_FILE, read_manifest
-from runtime.tracker import TrackerThresholds
+from runtime.artifacts.formats import MANIFEST_FILE
+from runtime.artifacts.manifest import read_manifest
+from runtime.core.atomic_io import atomic_dir
+from runtime.core.errors import InputError
+from runtime.tracking.graphs import GRAPH_NAMES
+from runtime.tracking.thresholds import TrackerThresholds
 
 # The int8 variant writes the same files (an int8 graph keeps its name; the manifest says its precision).
 EXPORT_FILES = frozenset({MANIFEST_FILE} | {f"{name}.onnx" for name in GRAPH_NAMES})

@@ -9,12 +9,13 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from runtime.atomic_io import write_json_atomic
-from runtime.graphs import GRAPH_NAMES
-from runtime.fields import file_sha256
-from runtime.manifest import AXES, MANIFEST_FILE, MANIFEST_FORMAT
-from runtime.model_config import ModelConfig
-from runtime.tracker import TrackerThresholds
+from runtime.artifacts.contract import AXES
+from runtime.artifacts.formats import MANIFEST_FILE, MANIFEST_FORMAT
+from runtime.core.atomic_io import write_json_atomic
+from runtime.core.regular_files import file_sha256
+from runtime.tracking.graphs import GRAPH_NAMES
+from runtime.tracking.model_config import ModelConfig
+from runtime.tracking.thresholds import TrackerThresholds
 
 
 def tensor_specs(values) -> list[dict]:

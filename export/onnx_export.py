@@ -13,9 +13,10 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from runtime.errors import InputError
-from runtime.manifest import MIN_OPSET, ROWS_AXIS, TRACK_AXIS, external_tensor, graph_names_io
-from runtime.model_config import ModelConfig
+from runtime.artifacts.contract import MIN_OPSET, ROWS_AXIS, TRACK_AXIS, graph_names_io
+from runtime.artifacts.external_data import external_tensor
+from runtime.core.errors import InputError
+from runtime.tracking.model_config import ModelConfig
 
 DEFAULT_OPSET = 18
 # torch.export may specialise a dynamic axis whose example size is 0 or 1 to that constant (the file then has a

@@ -17,10 +17,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.graphs import Graphs, feature_names
-from runtime.preprocess import preprocess_frame
-from runtime.scene import Scene
-from runtime.tracker import Tracker, TrackerThresholds, duplicates, row_scores
+from runtime.scenes.scene import Scene
+from runtime.tracking.graphs import Graphs, feature_names
+from runtime.tracking.preprocess import preprocess_frame
+from runtime.tracking.suppression import duplicates, row_scores
+from runtime.tracking.thresholds import TrackerThresholds
+from runtime.tracking.tracker import Tracker
 
 PARITY_FORMAT = "startrack.parity/1"
 
@@ -73,7 +75,7 @@ INT8_TOLERANCES = {
 class Variant:
     """What an artifact is compared with, and at which tolerances."""
 
-    name: str  # "fp32" | "int8": runtime.manifest.Manifest.variant
+    name: str  # "fp32" | "int8": runtime.artifacts.manifest.Manifest.variant
     reference: str  # what the "eager" side of the report is
     graph_tolerances: dict  # (graph, output) -> Tolerance
     chain: bool  # the ONNX decoder takes the ONNX backbone's features of the same frame, not the reference's
@@ -219,7 +221,7 @@ def threshold_flips(track_ids: np.ndarray, eager_logits: np.ndarray, onnx_logits
                     onnx_boxes: np.ndarray | None = None) -> list[str]:
     """Decisions the two decoder outputs take differently: rows [0, Q) against birth, track rows against
     keep (miss / emitted) and birth (misses reset), and with nms_radius (given the decoded boxes) the
-    duplicate decisions. Scores are the tracker's own (runtime.tracker.row_scores, float32), so a flip is
+    duplicate decisions. Scores are the tracker's own (runtime.tracking.suppression.row_scores, float32), so a flip is
     reported exactly when the two trackers decide differently."""
     se, so = row_scores(eager_logits)[0], row_scores(onnx_logits)[0]  # [N]
     out = []
@@ -240,7 +242,7 @@ def threshold_flips(track_ids: np.ndarray, eager_logits: np.ndarray, onnx_logits
 
 def _duplicate_flips(track_ids, eager_logits, onnx_logits, eager_boxes, onnx_boxes, num_queries: int,
                      th: TrackerThresholds) -> list[str]:
-    """The rows that runtime.tracker.duplicates calls a duplicate in one decoder output and not in the other."""
+    """The rows that runtime.tracking.suppression.duplicates calls a duplicate in one decoder output and not in the other."""
     masks = []
     for logits, boxes in ((eager_logits, eager_boxes), (onnx_logits, onnx_boxes)):
         score, label = row_scores(logits)
@@ -298,7 +300,7 @@ class _ScoreRecorder:
 
 
 def run_loop(graphs: Graphs, scene: Scene, thresholds: TrackerThresholds, frames=None) -> list[dict]:
-    """One tracker loop (the same steps as runtime.track_scene) keeping, per frame, what explains a decision."""
+    """One tracker loop (the same steps as runtime.tracking.track_scene) keeping, per frame, what explains a decision."""
     rec = _ScoreRecorder()
     tracker = Tracker(graphs, thresholds, recorder=rec)
     out = []

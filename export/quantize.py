@@ -13,10 +13,11 @@ from pathlib import Path
 from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from runtime.errors import InputError
-from runtime.evaluate import find_scene_dirs
-from runtime.preprocess import camera_order, preprocess_frame
-from runtime.scene import Scene, read_scene
+from runtime.core.errors import InputError
+from runtime.scenes.reader import read_scene
+from runtime.scenes.scene import Scene
+from runtime.scenes.scene_dirs import find_scene_dirs
+from runtime.tracking.preprocess import camera_order, preprocess_frame
 
 DEFAULT_CALIBRATION_FRAMES = 32
 CALIBRATION_METHOD = "minmax"  # the recorded name of CalibrationMethod.MinMax

@@ -1,5 +1,5 @@
 """Score checkpoints on annotated scenes with the official metrics, at one or more tracker thresholds: the
-learning curves and the threshold choice of the model card (artifacts/README.md) come from here.
+learning curves and the threshold choices of docs/experiments.md come from here.
 
     python scripts/score_checkpoints.py --scenes runs/tiny/val --out curve.json runs/tiny/stage1.step*.pt \
         [--thresholds 0.4/0.35 --thresholds 0.3/0.25] [--plot curve.png --label-from-dir]
@@ -26,13 +26,15 @@ import click
 import numpy as np
 import torch
 
-from runtime.atomic_io import write_json_atomic
-from runtime.evaluate import TABLE_COLUMNS, evaluate, find_scene_dirs
-from runtime.graphs import DecoderOutput
-from runtime.preprocess import preprocess_frame
-from runtime.scene import read_scene
-from runtime.submission import write_submission
-from runtime.tracker import Tracker, TrackerThresholds
+from runtime.core.atomic_io import write_json_atomic
+from runtime.evaluation.metrics import TABLE_COLUMNS, evaluate
+from runtime.evaluation.submission import write_submission
+from runtime.scenes.reader import read_scene
+from runtime.scenes.scene_dirs import find_scene_dirs
+from runtime.tracking.graphs import DecoderOutput
+from runtime.tracking.preprocess import preprocess_frame
+from runtime.tracking.thresholds import TrackerThresholds
+from runtime.tracking.tracker import Tracker
 from startrack_model.aux_head import DenseAuxHead, heatmap_proposals, load_aux_head
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint
 from startrack_model.eager_graphs import EagerGraphs

@@ -33,7 +33,7 @@
 #   STAGE1_RESUME_STEPS=4 STAGE1B_STEPS=3 STAGE1B_RESUME_STEPS=4 LMM_STEPS=3 STAGE3_STEPS=3 GRID=0.02/0.01 \
 #   NMS_GRID="0 2" SCALE_GRID="0 80" bash scripts/train_tiny.sh
 #
-# Times on 2 cores (Xeon with AMX, bf16): see artifacts/README.md. Where bfloat16 is not native (AVX2 only),
+# Times on 2 cores (Xeon with AMX, bf16): see artifacts/README.md and docs/experiments.md. Where bfloat16 is not native (AVX2 only),
 # startrack train runs float32, and the script is estimated there at about 6.5 h (the same file).
 set -euo pipefail
 

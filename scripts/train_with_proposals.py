@@ -1,4 +1,4 @@
-"""An experiment, not a shipped path (it lost; artifacts/README.md, "Query initialisation from the heatmap"):
+"""An experiment, not a shipped path (it lost; docs/experiments.md, "Query initialisation from heatmap proposals"):
 stage 3 (3-frame clips, backbone + FPN fixed, features from the cache) with K queries a frame initialised from the
 training-only auxiliary heatmap, placed after the learned detection queries and matched like them.
 

@@ -10,8 +10,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from runtime.errors import InputError
-from runtime.geometry import normalize_points
+from runtime.core.errors import InputError
+from runtime.core.geometry import normalize_points
 from startrack_model.checkpoint import read_checkpoint
 from startrack_model.denoising import REF_EPS
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from runtime.errors import InputError
-from runtime.model_config import BOX_CODE_SIZE, ModelConfig
+from runtime.core.errors import InputError
+from runtime.tracking.model_config import BOX_CODE_SIZE, ModelConfig
 from startrack_model.backbone import RESNET_LAYOUTS, ImageNormalizer, ResNet
 from startrack_model.decoder import Decoder, DecoderLayer
 from startrack_model.feature_sampling import Detr3DCrossAttention

@@ -10,10 +10,11 @@ from pathlib import Path
 
 import torch
 
-from runtime.atomic_io import write_bytes_atomic
-from runtime.errors import InputError
-from runtime.fields import file_sha256, key_field
-from runtime.model_config import ModelConfig
+from runtime.core.atomic_io import write_bytes_atomic
+from runtime.core.errors import InputError
+from runtime.core.fields import key_field
+from runtime.core.regular_files import file_sha256
+from runtime.tracking.model_config import ModelConfig
 from startrack_model.builder import build_model
 from startrack_model.model import StarTrack
 

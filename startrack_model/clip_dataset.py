@@ -8,11 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import InputError
-from runtime.geometry import boxes_world_to_ego, quat_to_yaw
-from runtime.model_config import BOX_CODE_SIZE, TRACKING_CLASSES, ModelConfig
-from runtime.preprocess import frame_projections, preprocess_frame
-from runtime.scene import Box, Scene, read_scene
+from runtime.core.errors import InputError
+from runtime.core.geometry import boxes_world_to_ego, quat_to_yaw
+from runtime.scenes.nuscenes_names import TRACKING_CLASSES
+from runtime.scenes.reader import read_scene
+from runtime.scenes.scene import Box, Scene
+from runtime.tracking.model_config import BOX_CODE_SIZE, ModelConfig
+from runtime.tracking.preprocess import frame_projections, preprocess_frame
 
 
 @dataclass(frozen=True)

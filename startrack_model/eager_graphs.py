@@ -1,11 +1,11 @@
-"""The eager torch implementation of runtime.graphs.Graphs: numpy float32 in, eval-mode torch, numpy out."""
+"""The eager torch implementation of runtime.tracking.graphs.Graphs: numpy float32 in, eval-mode torch, numpy out."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from runtime.graphs import DecoderOutput
+from runtime.tracking.graphs import DecoderOutput
 from startrack_model.model import StarTrack
 
 

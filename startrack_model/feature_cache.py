@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.atomic_io import write_json_atomic
-from runtime.errors import InputError
+from runtime.core.atomic_io import write_json_atomic
+from runtime.core.errors import InputError
 
 CACHE_FORMAT = "startrack.feature_cache/2"  # /1 lacks "autocast" (one version of startrack wrote it); still read
 CACHE_FORMAT_1 = "startrack.feature_cache/1"

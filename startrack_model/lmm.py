@@ -9,7 +9,7 @@ from torch import nn
 
 def rigid_to_9d(tf: torch.Tensor) -> torch.Tensor:
     """Rigid transforms [..., 4, 4] -> [..., 9] = [R[:, 0], R[:, 1], t] (6D rotation of Zhou et al. 2019, metres);
-    the torch twin of runtime.geometry.rigid_to_9d, for training."""
+    the torch twin of runtime.core.geometry.rigid_to_9d, for training."""
     return torch.cat([tf[..., :3, 0], tf[..., :3, 1], tf[..., :3, 3]], dim=-1)  # [..., 9]
 
 

@@ -10,12 +10,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.progress import progressbar
-from runtime.errors import InputError
-from runtime.geometry import ego_motion, object_motion, rigid_to_9d
-from runtime.preprocess import preprocess_frame
-from runtime.scene import Scene, read_scene
-from runtime.tracker import Tracker, TrackerThresholds
+from runtime.core.errors import InputError
+from runtime.core.geometry import ego_motion, object_motion, rigid_to_9d
+from runtime.core.progress import progressbar
+from runtime.scenes.reader import read_scene
+from runtime.scenes.scene import Scene
+from runtime.tracking.preprocess import preprocess_frame
+from runtime.tracking.thresholds import TrackerThresholds
+from runtime.tracking.tracker import Tracker
 from startrack_model.checkpoint import load_checkpoint, save_checkpoint
 from startrack_model.clip_dataset import find_scenes
 from startrack_model.eager_graphs import EagerGraphs

@@ -1,5 +1,5 @@
 """StarTrack: the whole model, plus the four graph modules (plain tensors in and out) that export/ and
-the eager runtime call. Graph forward() docstrings list the outputs; their names are runtime.graphs'."""
+the eager runtime call. Graph forward() docstrings list the outputs; their names are runtime.tracking.graphs'."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from startrack_model.track_embedding import TrackEmbedding
 class StarTrack(nn.Module):
     """Backbone + FPN, decoder over detection and track queries, latent motion model, track embedding.
 
-    `config` (a runtime.model_config.ModelConfig) is attached by the builder for checkpoints and manifests."""
+    `config` (a runtime.tracking.model_config.ModelConfig) is attached by the builder for checkpoints and manifests."""
 
     def __init__(self, *, normalizer: ImageNormalizer, backbone: ResNet, fpn: FPN, fpn_start_stage: int,
                  queries: QueryGenerator, decoder: Decoder, lmm: LatentMotionModel, track_embedding: TrackEmbedding):
@@ -62,7 +62,7 @@ class StarTrack(nn.Module):
         return self.lmm(self.lmm(query, object_transform), ego_transform)
 
     def graph_modules(self) -> dict[str, nn.Module]:
-        """The four graphs keyed by runtime.graphs.GRAPH_NAMES; they share this model's parameters."""
+        """The four graphs keyed by runtime.tracking.graphs.GRAPH_NAMES; they share this model's parameters."""
         return {"backbone": BackboneGraph(self), "decoder": DecoderGraph(self), "lmm": LmmGraph(self),
                 "track_embedding": TrackEmbeddingGraph(self)}
 

@@ -16,11 +16,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from runtime.progress import progressbar
-from runtime.errors import InputError
-from runtime.fields import Fields
-from runtime.geometry import ego_motion, move_reference_points, object_motion, rigid_to_9d
-from runtime.model_config import ModelConfig
+from runtime.core.errors import InputError
+from runtime.core.fields import Fields
+from runtime.core.geometry import ego_motion, move_reference_points, object_motion, rigid_to_9d
+from runtime.core.progress import progressbar
+from runtime.tracking.model_config import ModelConfig
 from startrack_model.aux_head import DenseAuxHead, dense_aux_loss, dense_targets
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
@@ -209,7 +209,7 @@ class ClipLoss(nn.Module):
         return dense_aux_loss(self.aux_head, feat, targets)
 
     def carry(self, tracks: TrainTracks, prev: ClipFrame, frame: ClipFrame) -> TrainTracks:
-        """runtime.tracker.Tracker.predict in torch: reference points by object then ego motion (numpy, the same
+        """runtime.tracking.tracker.Tracker.predict in torch: reference points by object then ego motion (numpy, the same
         functions), query through the one LMM twice and the track embedding. float32, as the exported graphs."""
         if not tracks.instances:
             return tracks

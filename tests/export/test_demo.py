@@ -3,9 +3,9 @@
 import json
 
 import cv2
-
 from artifact_builders import STRADDLE_BIAS, TINY, cli, export, make_checkpoint
-from runtime.submission import read_submission
+
+from runtime.evaluation.submission import read_submission
 
 
 def test_demo_tracks_scores_and_renders_a_held_out_scene(tmp_path):

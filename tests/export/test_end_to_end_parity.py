@@ -4,20 +4,19 @@ keep identical ids on every frame. The untrained tiny model's final class bias i
 And a scripted pair of backends whose one score crosses keep: the report names that frame, track and threshold."""
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.special import logit
 
-sys.path.insert(0, str(Path(__file__).parent))  # tests/ has no __init__.py: find the helper under any import mode
 from artifact_builders import cli, shared_tiny  # noqa: E402
 
 from export.parity import independent, run_loop, stepwise  # noqa: E402
-from runtime.graphs import DecoderOutput  # noqa: E402
-from runtime.scene import Camera, Frame, SceneWriter, read_scene  # noqa: E402
-from runtime.tracker import TrackerThresholds  # noqa: E402
+from runtime.scenes.reader import read_scene  # noqa: E402
+from runtime.scenes.scene import Camera, Frame  # noqa: E402
+from runtime.scenes.writer import SceneWriter  # noqa: E402
+from runtime.tracking.graphs import DecoderOutput  # noqa: E402
+from runtime.tracking.thresholds import TrackerThresholds  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -11,12 +11,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from artifact_builders import shared_tiny
 from hypothesis import given
 from hypothesis import strategies as st
 
-from artifact_builders import shared_tiny
-from runtime.errors import InputError
-from runtime.manifest import read_manifest
+from runtime.artifacts.manifest import read_manifest
+from runtime.core.errors import InputError
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "runtime"))
 import test_fuzz_inputs as fuzz  # noqa: E402 - the shared mutations; a module object, so no test is collected twice

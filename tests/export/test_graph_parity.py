@@ -2,18 +2,15 @@
 tiny-shaped and a paper-shaped model (ResNet-101, C=256, 6 layers, 300 queries; 96x176 input instead of
 1600x900), through the same OrtGraphs path the runtime takes (T = 0 included). Tolerances: export.parity's."""
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))  # tests/ has no __init__.py: find the helper under any import mode
 from artifact_builders import PAPER, export, make_checkpoint, make_rig, shared_tiny  # noqa: E402
 
 from export.parity import diff_stats, tolerance_for  # noqa: E402
-from runtime.ort_graphs import OrtGraphs  # noqa: E402
-from runtime.preprocess import ego_to_img  # noqa: E402
+from runtime.artifacts.ort_graphs import OrtGraphs  # noqa: E402
+from runtime.tracking.preprocess import ego_to_img  # noqa: E402
 from startrack_model.checkpoint import load_checkpoint  # noqa: E402
 from startrack_model.eager_graphs import EagerGraphs  # noqa: E402
 

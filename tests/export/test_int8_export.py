@@ -6,20 +6,18 @@ at the int8 bounds, while an fp32 artifact is still compared with eager at the f
 import hashlib
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import onnx
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))  # tests/ has no __init__.py: find the helper under any import mode
 from artifact_builders import TINY, cli, make_scene, shared_tiny  # noqa: E402
 
 from export.parity import DEFAULT_TOLERANCES, INT8_TOLERANCES, tolerance_for  # noqa: E402
-from runtime.errors import InputError  # noqa: E402
-from runtime.fields import file_sha256  # noqa: E402
-from runtime.manifest import read_manifest  # noqa: E402
-from runtime.model_config import CAMERA_NAMES  # noqa: E402
+from runtime.artifacts.manifest import read_manifest  # noqa: E402
+from runtime.core.errors import InputError  # noqa: E402
+from runtime.core.regular_files import file_sha256  # noqa: E402
+from runtime.scenes.nuscenes_names import CAMERA_NAMES  # noqa: E402
 
 CALIBRATION_SEED = 4000
 

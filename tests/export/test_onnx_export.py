@@ -3,8 +3,6 @@ exactly what they are; bad options refused with exit 2; a failed export leaves n
 
 import json
 import shutil
-import sys
-from pathlib import Path
 
 import numpy as np
 import onnx
@@ -13,14 +11,13 @@ import pytest
 import torch
 from onnx.external_data_helper import uses_external_data
 
-sys.path.insert(0, str(Path(__file__).parent))  # tests/ has no __init__.py: find the helper under any import mode
 from artifact_builders import TINY, cli, shared_tiny  # noqa: E402
 
 import export.onnx_export as onnx_export  # noqa: E402
 from export.artifacts import export_artifacts  # noqa: E402
 from export.onnx_export import ExportCheckError  # noqa: E402
-from runtime.fields import file_sha256  # noqa: E402
-from runtime.tracker import TrackerThresholds  # noqa: E402
+from runtime.core.regular_files import file_sha256  # noqa: E402
+from runtime.tracking.thresholds import TrackerThresholds  # noqa: E402
 
 GRAPH_FILES = ["backbone.onnx", "decoder.onnx", "lmm.onnx", "track_embedding.onnx"]
 

@@ -2,13 +2,13 @@
 
 from pathlib import Path
 
-from runtime.fields import file_sha256
-from runtime.manifest import read_manifest
-from runtime.model_config import PRESETS
-from runtime.ort_graphs import OrtGraphs
-from runtime.synth import write_scene
-from runtime.scene import read_scene
-from runtime.track_scene import track_scene
+from runtime.artifacts.manifest import read_manifest
+from runtime.artifacts.ort_graphs import OrtGraphs
+from runtime.core.regular_files import file_sha256
+from runtime.scenes.reader import read_scene
+from runtime.scenes.synth import write_scene
+from runtime.tracking.model_config import PRESETS
+from runtime.tracking.track_scene import track_scene
 from startrack_model.checkpoint import read_checkpoint
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"

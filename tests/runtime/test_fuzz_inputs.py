@@ -19,11 +19,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from runtime.errors import InputError
-from runtime.nuscenes_tables import build_tables
-from runtime.preprocess import preprocess_frame
-from runtime.scene import Box, Camera, Frame, SceneWriter, read_scene
-from runtime.submission import DEFAULT_META, read_submission
+from runtime.core.errors import InputError
+from runtime.evaluation.nuscenes_tables import build_tables
+from runtime.evaluation.submission import DEFAULT_META, read_submission
+from runtime.scenes.reader import read_scene
+from runtime.scenes.scene import Box, Camera, Frame
+from runtime.scenes.writer import SceneWriter
+from runtime.tracking.preprocess import preprocess_frame
 
 EXAMPLES = int(os.environ.get("STARTRACK_FUZZ_EXAMPLES", "150"))
 FUZZ = settings(derandomize=True, deadline=None, max_examples=EXAMPLES, database=None,

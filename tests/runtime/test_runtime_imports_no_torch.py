@@ -20,7 +20,8 @@ def _runtime_modules() -> list[str]:
 
 def test_runtime_modules_exist():
     names = _runtime_modules()
-    for expected in ("runtime.scene", "runtime.cli", "runtime.graphs", "runtime.model_config"):
+    for expected in ("runtime.scenes.reader", "runtime.cli.main", "runtime.tracking.graphs",
+                     "runtime.tracking.model_config", "runtime.artifacts.manifest"):
         assert expected in names
 
 

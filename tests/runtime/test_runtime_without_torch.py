@@ -6,22 +6,20 @@ import os
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "export"))  # the shared export helper
 from artifact_builders import ROOT, cli, shared_tiny  # noqa: E402
 
-from runtime.ort_graphs import OrtGraphs  # noqa: E402
-from runtime.scene import read_scene  # noqa: E402
-from runtime.submission import read_submission  # noqa: E402
-from runtime.track_scene import track_scene  # noqa: E402
+from runtime.artifacts.ort_graphs import OrtGraphs  # noqa: E402
+from runtime.evaluation.submission import read_submission  # noqa: E402
+from runtime.scenes.reader import read_scene  # noqa: E402
+from runtime.tracking.track_scene import track_scene  # noqa: E402
 
 # The command runs in an interpreter where `import torch` raises ImportError (a shim package first on the
 # path, as if torch were not installed) and must not have loaded torch, onnx, startrack_model or export.
-RUN = ("import sys; from runtime.cli import main; main(sys.argv[1:], standalone_mode=False); "
+RUN = ("import sys; from runtime.cli.main import main; main(sys.argv[1:], standalone_mode=False); "
        "loaded = [m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx', 'startrack_model', 'export')]; "
        "assert not loaded, loaded")
 

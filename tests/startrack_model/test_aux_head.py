@@ -6,16 +6,22 @@ import math
 import numpy as np
 import pytest
 import torch
-
-from runtime.errors import InputError
-from runtime.model_config import TRACKING_CLASSES
 from small_model_setup import rig
-from startrack_model.aux_head import (DenseAuxHead, centernet_focal_loss, dense_aux_loss, dense_targets,
-                                      heatmap_proposals, load_aux_head)
+from test_train import SIX_CAMS, data, one_thread  # noqa: F401 - fixtures
+
+from runtime.core.errors import InputError
+from runtime.scenes.nuscenes_names import TRACKING_CLASSES
+from startrack_model.aux_head import (
+    DenseAuxHead,
+    centernet_focal_loss,
+    dense_aux_loss,
+    dense_targets,
+    heatmap_proposals,
+    load_aux_head,
+)
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint
 from startrack_model.train import TrainOptions, train
-from test_train import SIX_CAMS, data, one_thread  # noqa: F401 - fixtures
 
 W, H = 96, 64  # small_model_setup.rig: focal W / 2 = 48 at the image centre
 

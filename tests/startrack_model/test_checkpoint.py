@@ -8,12 +8,11 @@ import zipfile
 
 import pytest
 import torch
-
-from runtime.errors import InputError
-from runtime.fields import file_sha256
-from startrack_model.checkpoint import CHECKPOINT_FORMAT, TRAIN_SLACK_BYTES, load_checkpoint, save_checkpoint
-
 from small_model_setup import SMALL, frame_inputs, randomize, small_model
+
+from runtime.core.errors import InputError
+from runtime.core.regular_files import file_sha256
+from startrack_model.checkpoint import CHECKPOINT_FORMAT, TRAIN_SLACK_BYTES, load_checkpoint, save_checkpoint
 
 
 class _WritesMarker:

@@ -3,12 +3,14 @@ out-of-range objects are left out; clips are the windows of consecutive frames."
 
 import numpy as np
 import pytest
-
-from runtime.errors import InputError
-from runtime.geometry import make_transform, yaw_to_matrix, yaw_to_quat
-from runtime.preprocess import preprocess_frame
-from runtime.scene import Box, Camera, Frame, SceneWriter, read_scene
 from small_model_setup import EGO_TO_CAM_FORWARD, SMALL
+
+from runtime.core.errors import InputError
+from runtime.core.geometry import make_transform, yaw_to_matrix, yaw_to_quat
+from runtime.scenes.reader import read_scene
+from runtime.scenes.scene import Box, Camera, Frame
+from runtime.scenes.writer import SceneWriter
+from runtime.tracking.preprocess import preprocess_frame
 from startrack_model.clip_dataset import ClipDataset, find_scenes, frame_targets, load_training_scenes
 
 # Ego at world (10, 5, 0) facing +y (yaw 90 degrees): ego x = world y, ego y = -world x.

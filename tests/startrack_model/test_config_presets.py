@@ -4,8 +4,8 @@ import dataclasses
 
 import pytest
 
-from runtime.errors import InputError
-from runtime.model_config import PRESETS, ModelConfig
+from runtime.core.errors import InputError
+from runtime.tracking.model_config import PRESETS, ModelConfig
 from startrack_model.builder import build_model, count_parameters, validate_config
 
 

@@ -7,15 +7,15 @@ import sys
 import textwrap
 
 import torch
-
-from runtime.synth import write_scene
-from startrack_model.builder import build_model
 from test_train import SIX_CAMS
+
+from runtime.scenes.synth import write_scene
+from startrack_model.builder import build_model
 
 WORKER = textwrap.dedent("""
     import json, os, sys
     import torch
-    from runtime.model_config import ModelConfig
+    from runtime.tracking.model_config import ModelConfig
     from startrack_model import train as train_module
 
     data, out_dir, config = sys.argv[1], sys.argv[2], ModelConfig.from_dict(json.loads(sys.argv[3]))

@@ -6,9 +6,10 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-
-from runtime.synth import write_scene
 from small_model_setup import SMALL, frame_inputs, randomize, small_model
+
+from runtime.scenes.reader import read_scene
+from runtime.scenes.synth import write_scene
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint
 from startrack_model.clip_dataset import ClipDataset, FrameTargets
@@ -16,7 +17,6 @@ from startrack_model.denoising import denoising_attention_mask, make_denoising_q
 from startrack_model.losses import LossWeights
 from startrack_model.matcher import HungarianMatcher
 from startrack_model.train import ClipLoss, TrainOptions, train
-from runtime.scene import read_scene
 
 PC = SMALL.pc_range
 CAR = [10.0, -4.0, 0.8, np.log(1.8), np.log(4.4), np.log(1.6), 0.0, 1.0, 0.0, 0.0]

@@ -1,12 +1,11 @@
-"""EagerGraphs implements runtime.graphs.Graphs: numpy float32 in and out, the same numbers as the graph modules."""
+"""EagerGraphs implements runtime.tracking.graphs.Graphs: numpy float32 in and out, the same numbers as the graph modules."""
 
 import numpy as np
 import torch
-
-from runtime.graphs import DecoderOutput
-from startrack_model.eager_graphs import EagerGraphs
-
 from small_model_setup import SMALL, frame_inputs, randomize, small_model
+
+from runtime.tracking.graphs import DecoderOutput
+from startrack_model.eager_graphs import EagerGraphs
 
 
 def test_four_graphs_numpy_in_numpy_out():

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-
-from runtime.cli import main
-from runtime.errors import InputError
-from runtime.scene import read_scene
 from small_model_setup import randomize
+from test_train import SIX_CAMS, data, one_thread  # noqa: F401 - fixtures
+
+from runtime.cli.main import main
+from runtime.core.errors import InputError
+from runtime.scenes.reader import read_scene
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, save_checkpoint
 from startrack_model.clip_dataset import ClipDataset
@@ -20,7 +21,6 @@ from startrack_model.feature_cache import CACHE_FORMAT, CACHE_FORMAT_1, INFO_FIL
 from startrack_model.losses import LossWeights
 from startrack_model.matcher import HungarianMatcher
 from startrack_model.train import ClipLoss, TrainOptions, train
-from test_train import SIX_CAMS, data, one_thread  # noqa: F401 - fixtures
 
 CFG = SIX_CAMS
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -2,9 +2,9 @@
 
 from click.testing import CliRunner
 
-from runtime.cli import main
-from runtime.model_config import PRESETS
-from runtime.fields import file_sha256
+from runtime.cli.main import main
+from runtime.core.regular_files import file_sha256
+from runtime.tracking.model_config import PRESETS
 from startrack_model.checkpoint import load_checkpoint
 
 

@@ -2,11 +2,10 @@
 
 import numpy as np
 import torch
-
-from runtime import geometry
-from startrack_model.lmm import LatentMotionModel, rigid_to_9d
-
 from small_model_setup import randomize, small_model
+
+from runtime.core import geometry
+from startrack_model.lmm import LatentMotionModel, rigid_to_9d
 
 C, HEADS = 32, 4
 D = C // HEADS

@@ -5,9 +5,9 @@ import json
 import torch
 from click.testing import CliRunner
 
-from runtime.cli import main
-from runtime.model_config import preset
-from runtime.submission import read_submission
+from runtime.cli.main import main
+from runtime.evaluation.submission import read_submission
+from runtime.tracking.model_config import preset
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import save_checkpoint
 

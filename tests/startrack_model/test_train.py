@@ -9,15 +9,17 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-
-from runtime.cli import main
-from runtime.commands.train import train as train_command
-from runtime.geometry import make_transform, yaw_to_matrix
-from runtime.preprocess import preprocess_frame
-from runtime.scene import read_scene
-from runtime.synth import write_scene
-from runtime.tracker import Tracker, TrackerThresholds, TrackTable
 from small_model_setup import SMALL, randomize
+
+from runtime.cli.main import main
+from runtime.cli.train import train as train_command
+from runtime.core.geometry import make_transform, yaw_to_matrix
+from runtime.scenes.reader import read_scene
+from runtime.scenes.synth import write_scene
+from runtime.tracking.preprocess import preprocess_frame
+from runtime.tracking.thresholds import TrackerThresholds
+from runtime.tracking.track_table import TrackTable
+from runtime.tracking.tracker import Tracker
 from startrack_model import train as train_module
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint

@@ -1,0 +1,62 @@
+"""`startrack demo`: the shipped default end to end on a held-out synthetic scene, with onnxruntime only."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from runtime.artifacts.ort_graphs import OrtGraphs
+from runtime.cli.options import PATH, user_errors
+from runtime.core.atomic_io import check_output
+from runtime.core.errors import InputError
+from runtime.core.progress import progressbar
+from runtime.evaluation.metrics import evaluate, format_metrics_table
+from runtime.evaluation.submission import write_submission
+from runtime.render.video import render_video
+from runtime.scenes.reader import read_scene
+from runtime.scenes.synth.generate import write_scene
+from runtime.tracking.track_scene import track_scene
+
+SHIPPED = Path(__file__).resolve().parents[2] / "artifacts" / "tiny"
+HELD_OUT_SEED = 1000  # training scenes use small seeds (scripts/train_tiny.sh: 1 and 2)
+
+
+@click.command("demo")
+@click.option("--out", default="demo", show_default=True, type=PATH,
+              help="Folder for the scene, tracks.json, metrics.json and video.mp4.")
+@click.option("--onnx", "onnx_dir", default=str(SHIPPED), show_default=True, type=PATH,
+              help="Artifacts directory to run (the shipped tiny model by default).")
+@click.option("--frames", type=click.IntRange(min=2), default=20, show_default=True,
+              help="Length of the held-out scene in keyframes (0.5 s apart).")
+@click.option("--seed", type=click.IntRange(min=0), default=HELD_OUT_SEED, show_default=True,
+              help="Synthetic world seed; the default is held out from training.")
+@click.option("--video/--no-video", default=True, show_default=True, help="Also render demo.mp4.")
+@user_errors
+def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool):
+    """Synthesize a held-out scene, track it with the ONNX graphs, score it with the official nuScenes metrics,
+    and render the result. Exit 1 when nothing was tracked (2 stays for bad input)."""
+    if not (Path(onnx_dir) / "manifest.json").is_file():
+        raise InputError(onnx_dir, "--onnx", "no manifest.json: no model is shipped there yet; train one "
+                                             "(scripts/train_tiny.sh) and `startrack export` it, then pass --onnx")
+    out_dir = check_output(out, "--out", kind="folder", inputs=[("--onnx", onnx_dir)])
+    graphs = OrtGraphs(onnx_dir)
+    with progressbar(length=frames, label="synthesizing a held-out scene") as bar:
+        scene_dir = write_scene(out_dir / "scenes", seed, 0, frames, 800, 450, on_frame=lambda: bar.update(1))
+    scene = read_scene(scene_dir)
+    results = track_scene(graphs, scene, graphs.thresholds)
+    write_submission(out_dir / "tracks.json", results)
+    boxes = sum(map(len, results.values()))
+    click.echo(f"tracked {scene.name}: {boxes} boxes over {len(results)} frames -> {out_dir / 'tracks.json'}",
+               err=True)
+    if boxes:
+        click.echo(format_metrics_table(evaluate(out_dir / "tracks.json", [scene_dir], out_dir / "metrics.json")))
+    if video:
+        with progressbar(length=len(scene.frames), label="rendering") as bar:
+            render_video(scene, results, out_dir / "video.mp4", on_frame=lambda: bar.update(1))
+    written = ["tracks.json"] + (["metrics.json"] if boxes else []) + (["video.mp4"] if video else [])
+    click.echo(f"wrote {', '.join(str(out_dir / name) for name in written)} (scene: {scene_dir})")
+    if not boxes:
+        click.echo(f"error: the model tracked nothing on {scene.name}, so there is nothing to score", err=True)
+        sys.exit(1)

@@ -1,0 +1,87 @@
+"""`startrack infer --scenes` with jobs and shards, and `startrack merge`: one submission for a whole split, the
+same bytes however it is split up, on the shipped model (onnxruntime only)."""
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from runtime.cli.infer import parse_shard, shard_of
+from runtime.core.errors import InputError
+from runtime.scenes.synth import write_scene
+
+SHIPPED = Path(__file__).resolve().parents[3] / "artifacts" / "tiny"
+LOW = ["--birth", "0.1", "--keep", "0.1"]  # boxes in every frame, so the bytes say something
+
+
+def startrack(*args):
+    return subprocess.run([sys.executable, "-m", "runtime", *map(str, args)], capture_output=True, text=True,
+                          timeout=300)
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory):
+    root = tmp_path_factory.mktemp("split")
+    for i in range(3):
+        write_scene(root, 5, i, 2, 352, 192)
+    return root
+
+
+def digest(path):
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def test_jobs_and_merged_shards_give_the_bytes_of_one_run(split, tmp_path):
+    one = ["infer", "--onnx", SHIPPED, "--scenes", split, "--threads", "1", *LOW]
+    assert startrack(*one, "--out", tmp_path / "all.json").returncode == 0
+    r = startrack(*one, "--out", tmp_path / "jobs.json", "--jobs", "2", "--oversubscribe")
+    assert r.returncode == 0, r.stderr
+    for i in range(2):
+        r = startrack(*one, "--out", tmp_path / f"shard{i}.json", "--shard", f"{i}/2")
+        assert r.returncode == 0, r.stderr
+    r = startrack("merge", tmp_path / "shard1.json", tmp_path / "shard0.json", "--out", tmp_path / "merged.json")
+    assert r.returncode == 0, r.stderr
+    whole = json.loads((tmp_path / "all.json").read_text())["results"]
+    assert len(whole) == 6 and all(whole.values())  # 3 scenes x 2 frames, boxes in each
+    assert len(json.loads((tmp_path / "shard0.json").read_text())["results"]) == 4  # scenes 0 and 2
+    assert digest(tmp_path / "all.json") == digest(tmp_path / "jobs.json") == digest(tmp_path / "merged.json")
+    assert "scenes: 3/3 (100%)" in startrack(*one, "--out", tmp_path / "again.json").stderr  # progress per scene
+
+
+def test_merge_refuses_a_frame_in_two_files_in_one_line(split, tmp_path):
+    base = ["infer", "--onnx", SHIPPED, "--scenes", split, "--threads", "1", *LOW, "--shard", "0/2"]
+    assert startrack(*base, "--out", tmp_path / "a.json").returncode == 0
+    r = startrack("merge", tmp_path / "a.json", tmp_path / "a.json", "--out", tmp_path / "m.json")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "frame also in" in r.stderr, r.stderr
+    assert not (tmp_path / "m.json").exists()
+
+
+@pytest.mark.parametrize("args,option", [
+    (["--shard", "2/2"], "--shard"), (["--shard", "a/b"], "--shard"),
+    (["--jobs", "2", "--threads", str((os.cpu_count() or 1) + 1)], "--threads"),
+])
+def test_bad_split_options_are_one_line(split, tmp_path, args, option):
+    r = startrack("infer", "--onnx", SHIPPED, "--scenes", split, "--out", tmp_path / "x.json", *args)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and option in r.stderr, r.stderr
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_jobs_need_scenes_and_scene_excludes_scenes(split, tmp_path):
+    scene = next(split.iterdir())
+    for args in (["--scene", scene, "--jobs", "2"], ["--scene", scene, "--scenes", split], []):
+        r = startrack("infer", "--onnx", SHIPPED, "--out", tmp_path / "x.json", *args)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, (args, r.stderr)
+
+
+def test_shards_are_disjoint_and_cover_the_split():
+    scenes = [Path(f"s/{c}") for c in "edcbag"]
+    parts = [shard_of(scenes, (i, 4)) for i in range(4)]
+    assert sorted(p for part in parts for p in part) == sorted(scenes)
+    assert parts[0] == [Path("s/a"), Path("s/e")] and parts[3] == [Path("s/d")]
+    assert parse_shard(None) == (0, 1) and parse_shard("3/4") == (3, 4)
+    with pytest.raises(InputError):
+        parse_shard("4/4")
