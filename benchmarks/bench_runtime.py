@@ -6,8 +6,9 @@ track embedding run), exported to a temp dir, one synthetic scene at the model's
 Tracker.step over one warm-up frame and --frames timed frames; the medians and the ratio eager / onnxruntime.
 
 --report: the shipped model (artifacts/tiny.pt + artifacts/tiny/) for the tiny preset when present, else an
-untrained one as above; the paper preset untrained at --paper-size. Scenes are rendered at 800x450 whatever the
-model size, so the real decode + resize path is measured. Medians over the frames after the first:
+untrained one as above; the detr3d_r101 preset (DETR3D as published) untrained at --published-size. Scenes are
+rendered at 800x450 whatever the model size, so the real decode + resize path is measured. Medians over the frames
+after the first:
 preprocessing (parallel and serial decode; JPEG reduced decode for comparison only), per-graph time and share
 of Tracker.step, the decoder at T = 0/50/200/500 random track rows, eager vs onnxruntime, fp32 vs int8
 (--int8 DIR, the tiny preset's int8 artifacts), 1 vs 2 threads, IO binding vs numpy features, the backbone's
@@ -16,8 +17,9 @@ with prefetch on, off, and on with a serial decode; JSON writing timed too): fra
 of 25, host share (wall per frame less the graphs' own time, over the wall) and process CPU time per frame.
 It refuses to start (exit 3) when the 1-minute load average is above 0.5, unless --allow-busy.
 
-    python benchmarks/bench_runtime.py [--presets tiny paper] [--paper-size 450x800] [--frames 10] [--threads N]
-    python benchmarks/bench_runtime.py --report [--presets tiny paper] [--frames 20] [--paper-frames 4]
+    python benchmarks/bench_runtime.py [--presets tiny detr3d_r101] [--published-size 450x800] [--frames 10]
+                                       [--threads N]
+    python benchmarks/bench_runtime.py --report [--presets tiny detr3d_r101] [--frames 20] [--published-frames 4]
                                        [--threads 2] [--int8 DIR] [--json OUT] [--allow-busy]
 """
 
@@ -45,9 +47,10 @@ from flops import graph_flops, matmul_peak, repeat_seconds, torch_matmul_peak  #
 
 from runtime.scenes.reader import read_scene  # noqa: E402
 from runtime.tracking import preprocess  # noqa: E402
-from runtime.tracking.preprocess import preprocess_frame  # noqa: E402
+from runtime.tracking.preprocess import model_to_world, preprocess_frame  # noqa: E402
 from runtime.tracking.tracker import Tracker  # noqa: E402
 
+PUBLISHED = "detr3d_r101"  # the published architecture measured beside the tiny preset
 CLASS_BIAS = -1.5  # scores of the untrained model near birth/keep, so the track count T is not always 0
 BUSY_LOAD = 0.5  # a 1-minute load average above this before the start: the numbers would be someone else's too
 EXIT_BUSY = 3
@@ -129,10 +132,10 @@ def time_steps(graphs, frames, thresholds=None) -> dict:
     timed = TimedGraphs(graphs)
     tracker = TimedTracker(timed, *([thresholds] if thresholds is not None else []))
     steps, per_graph, tracks = [], {g: [] for g in GRAPHS}, []
-    for frame, images, ego_to_img in frames:
+    for frame, images, model_to_img, pose in frames:
         tracks.append(len(tracker.tracks))
         start = time.perf_counter()
-        tracker.step(images, ego_to_img, frame.ego_to_world, frame.timestamp_us, frame.token)
+        tracker.step(images, model_to_img, pose, frame.timestamp_us, frame.token)
         end = time.perf_counter()
         steps.append(end - start)
         for g, s in timed.per_frame(start, end).items():
@@ -166,7 +169,7 @@ def time_io_binding(ort_graphs, images, ego_to_img, repeats: int) -> dict:
     feat_names = [o.name for o in backbone.get_outputs()]
     out_names = [o.name for o in decoder.get_outputs()]
     channels = int(ort_graphs.config["embed_dims"])
-    extra = {"ego_to_img": ego_to_img, "track_query": np.zeros((0, channels), np.float32),
+    extra = {ort_graphs.manifest.projection_input: ego_to_img, "track_query": np.zeros((0, channels), np.float32),
              "track_ref": np.zeros((0, 3), np.float32)}
 
     def plain():
@@ -322,7 +325,7 @@ def report_preset(name: str, size, n_frames: int, threads: int, int8_dir: str | 
     scene = read_scene(write_scene(work / f"{name}-scenes", 0, 0, n_frames + 1, *SCENE_SIZE))
     r["scene"] = f"{SCENE_SIZE[1]}x{SCENE_SIZE[0]}, {len(scene.frames)} frames"
     r["preprocessing"] = time_preprocessing(scene, config)
-    frames = [(f, *preprocess_frame(scene, f, config)) for f in scene.frames]
+    frames = [(f, *preprocess_frame(scene, f, config), model_to_world(scene, f, config)) for f in scene.frames]
 
     torch.set_num_threads(threads)
     ort = {t: OrtGraphs(artifacts, threads=t) for t in sorted({1, threads})}
@@ -454,10 +457,10 @@ def time_backend(graphs, frames) -> tuple[list[float], list[int]]:
     """Seconds of Tracker.step per frame (warm-up frame excluded) and the track count entering each frame."""
     tracker = Tracker(graphs)
     seconds, tracks = [], []
-    for frame, images, ego_to_img in frames:
+    for frame, images, model_to_img, pose in frames:
         tracks.append(len(tracker.tracks))
         start = time.perf_counter()
-        tracker.step(images, ego_to_img, frame.ego_to_world, frame.timestamp_us, frame.token)
+        tracker.step(images, model_to_img, pose, frame.timestamp_us, frame.token)
         seconds.append(time.perf_counter() - start)
     return seconds[1:], tracks[1:]
 
@@ -475,7 +478,8 @@ def bench(name: str, size: tuple[int, int] | None, n_frames: int, threads: int |
                     str(n_frames + 1), "--width", str(cfg.image_width), "--height", str(cfg.image_height)],
                    cwd=ROOT, check=True, capture_output=True)
     scene = read_scene(next((work / f"{name}-scenes").iterdir()))
-    frames = [(f, *preprocess_frame(scene, f, cfg.to_dict())) for f in scene.frames]
+    frames = [(f, *preprocess_frame(scene, f, cfg.to_dict()), model_to_world(scene, f, cfg.to_dict()))
+              for f in scene.frames]
     if threads is not None:
         torch.set_num_threads(threads)
     eager_s, eager_t = time_backend(EagerGraphs(model), frames)
@@ -489,26 +493,28 @@ def bench(name: str, size: tuple[int, int] | None, n_frames: int, threads: int |
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--report", action="store_true", help="the whole table (see above)")
-    p.add_argument("--presets", nargs="+", default=["tiny", "paper"], choices=["tiny", "paper"])
-    p.add_argument("--paper-size", default="450x800", help="HxW for the paper preset ('full' for 900x1600)")
+    p.add_argument("--presets", nargs="+", default=["tiny", PUBLISHED], choices=["tiny", PUBLISHED])
+    p.add_argument("--published-size", default="450x800", help=f"HxW for {PUBLISHED} ('full' for 900x1600)")
     p.add_argument("--frames", type=int, default=None, help="timed frames (default 10; --report: 20 for tiny, "
                                                              "at least 3)")
-    p.add_argument("--paper-frames", type=int, default=4, help="--report: timed frames of the paper preset (>= 3)")
+    p.add_argument("--published-frames", type=int, default=4, help=f"--report: timed frames of {PUBLISHED} (>= 3)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch and onnxruntime intra-op threads (--report: default the cores)")
     p.add_argument("--int8", default=None, help="--report: the shipped tiny model's int8 artifacts directory")
     p.add_argument("--json", default=None, help="--report: also write the numbers to this JSON file (atomically)")
     p.add_argument("--allow-busy", action="store_true", help="--report: run even when the machine is busy")
     args = p.parse_args()
-    for flag, value in (("--frames", args.frames), ("--paper-frames", args.paper_frames), ("--threads", args.threads)):
+    for flag, value in (("--frames", args.frames), ("--published-frames", args.published_frames),
+                        ("--threads", args.threads)):
         if value is not None and value < 1:
             p.error(f"{flag} must be at least 1")
     warnings.simplefilter("ignore")  # the exporter's deprecation chatter
-    paper_size = None if args.paper_size == "full" else tuple(int(x) for x in args.paper_size.split("x"))
+    published_size = (None if args.published_size == "full"
+                      else tuple(int(x) for x in args.published_size.split("x")))
     if args.report:
-        if min(args.frames or 3, args.paper_frames) < 3:
+        if min(args.frames or 3, args.published_frames) < 3:
             p.error("--report needs at least 3 frames (the end-to-end steady state is taken between frames)")
-        sys.exit(report(args, paper_size))
+        sys.exit(report(args, published_size))
     import torch
 
     frames = args.frames or 10
@@ -516,13 +522,13 @@ def main() -> None:
           "median of Tracker.step (backbone + decoder + lmm + track embedding + lifecycle)")
     with tempfile.TemporaryDirectory(prefix="startrack-bench-") as tmp:
         for name in args.presets:
-            r = bench(name, paper_size if name == "paper" else None, frames, args.threads, Path(tmp))
+            r = bench(name, published_size if name == PUBLISHED else None, frames, args.threads, Path(tmp))
             print(f"{r['preset']:<6} {r['input']:>9}  eager {r['eager_median_s'] * 1e3:8.1f} ms  onnxruntime "
                   f"{r['onnx_median_s'] * 1e3:8.1f} ms  eager/onnx {r['ratio']:.2f}x  T {r['tracks'][0]}-"
                   f"{r['tracks'][1]} (same in both: {r['same_tracks']})  export {r['export_s']:.0f} s", flush=True)
 
 
-def report(args, paper_size) -> int:
+def report(args, published_size) -> int:
     load = os.getloadavg()[0]
     busy = machine_busy(load)
     if busy and not args.allow_busy:
@@ -541,8 +547,8 @@ def report(args, paper_size) -> int:
     results = []
     with tempfile.TemporaryDirectory(prefix="startrack-bench-") as tmp:
         for name in args.presets:
-            frames = args.paper_frames if name == "paper" else (args.frames or 20)
-            results.append(report_preset(name, paper_size if name == "paper" else None, frames, threads,
+            frames = args.published_frames if name == PUBLISHED else (args.frames or 20)
+            results.append(report_preset(name, published_size if name == PUBLISHED else None, frames, threads,
                                          args.int8, Path(tmp), peaks))
             print(format_report(results[-1:], header if len(results) == 1 else ""), flush=True)
     if args.json:

@@ -1,7 +1,8 @@
 """FLOPs of an ONNX graph from its shapes, and the machine's fp32 matmul peak in onnxruntime (not a test).
 
-A multiply-add counts 2 FLOPs; only Conv, MatMul and Gemm are counted (they are all but a fraction of a
-percent of a ResNet + FPN). Shapes come from onnx shape inference, so the graph needs static input shapes.
+A multiply-add counts 2 FLOPs; only Conv, DeformConv (its convolution; the bilinear sampling is not counted),
+MatMul and Gemm are counted (they are all but a fraction of a percent of a ResNet + FPN). Shapes come from onnx
+shape inference, so the graph needs static input shapes.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from onnx import TensorProto, helper
 
 
 def graph_flops(model: onnx.ModelProto) -> int:
-    """2 x the multiply-adds of every Conv, MatMul and Gemm node of `model` (a QDQ graph's too: its Conv
+    """2 x the multiply-adds of every Conv, DeformConv, MatMul and Gemm node of `model` (a QDQ graph's too: its Conv
     weights come through DequantizeLinear, whose output shape is inferred)."""
     inferred = onnx.shape_inference.infer_shapes(model)
     graph = inferred.graph
@@ -32,7 +33,7 @@ def graph_flops(model: onnx.ModelProto) -> int:
 
     macs = 0
     for node in graph.node:
-        if node.op_type == "Conv":
+        if node.op_type in ("Conv", "DeformConv"):  # both take the weight as their second input
             weight = shape(node, node.input[1])  # [C_out, C_in / group, k...]
             macs += math.prod(shape(node, node.output[0])) * math.prod(weight[1:])  # [N, C_out, spatial...]
         elif node.op_type == "MatMul":

@@ -1,6 +1,6 @@
 """Checkpoint -> artifacts directory (four graphs + manifest.json), fp32 or the int8 variant (the backbone
-quantised), written as a whole directory or not at all; the runtime's own verifier (runtime.artifacts.manifest.read_manifest)
-must accept it before it appears under its name."""
+quantised), written as a whole directory or not at all; the runtime's own verifier
+(runtime.artifacts.manifest.read_manifest) must accept it before it appears under its name."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 from export.manifest_writer import build_manifest, write_manifest
 from export.onnx_export import (
-    DEFAULT_OPSET,
+    default_opset,
     ExportCheckError,
     check_graph,
     check_opset,
@@ -41,11 +41,12 @@ def check_out_dir(out_dir: str | Path) -> None:
                                        "be replaced whole: choose an empty or new directory")
 
 
-def export_artifacts(ckpt: str | Path, out_dir: str | Path, opset: int = DEFAULT_OPSET,
+def export_artifacts(ckpt: str | Path, out_dir: str | Path, opset: int | None = None,
                      thresholds: TrackerThresholds = TrackerThresholds(), progress=None,
                      calibration: CalibrationSet | None = None) -> dict:
     """Export the checkpoint's model into out_dir and return the manifest written there."""
-    check_opset(opset)  # refuse a bad option before the model is even loaded
+    if opset is not None:
+        check_opset(opset)  # refuse a bad option before the model is even loaded
     check_out_dir(out_dir)
     from startrack_model.checkpoint import load_checkpoint
 
@@ -53,11 +54,14 @@ def export_artifacts(ckpt: str | Path, out_dir: str | Path, opset: int = DEFAULT
     return export_model(model, cfg, ckpt_sha, out_dir, opset, thresholds, progress, calibration)
 
 
-def export_model(model, cfg, checkpoint_sha256: str, out_dir: str | Path, opset: int = DEFAULT_OPSET,
+def export_model(model, cfg, checkpoint_sha256: str, out_dir: str | Path, opset: int | None = None,
                  thresholds: TrackerThresholds = TrackerThresholds(), progress=None,
                  calibration: CalibrationSet | None = None, calibration_progress=None) -> dict:
     """fp32 graphs, or with `calibration` the int8 variant: QUANTIZED_GRAPHS in static QDQ int8 calibrated on
-    it, each checked like an fp32 graph. calibration_progress() is called once per calibration frame."""
+    it, each checked like an fp32 graph. calibration_progress() is called once per calibration frame. opset
+    None: default_opset(cfg)."""
+    opset = default_opset(cfg) if opset is None else opset
+    check_opset(opset, cfg)
     with atomic_dir(out_dir) as tmp:
         ir_versions = export_graphs(model, cfg, tmp, opset, progress)
         precision = {}

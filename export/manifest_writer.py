@@ -1,4 +1,4 @@
-"""The manifest (format startrack.artifacts/5) of an export, built from what the written .onnx files declare, with
+"""The manifest (format startrack.artifacts/6) of an export, built from what the written .onnx files declare, with
 each graph's precision and what its int8 graphs were calibrated on."""
 
 from __future__ import annotations
@@ -18,6 +18,9 @@ from runtime.tracking.model_config import ModelConfig
 from runtime.tracking.thresholds import TrackerThresholds
 
 
+FP32_ONLY_OPS = ("DeformConv",)  # onnxruntime.quantization has no int8 form of these; they stay fp32
+
+
 def tensor_specs(values) -> list[dict]:
     """ONNX ValueInfos -> [{"name", "dtype" (numpy name), "shape" (ints and axis names)}]."""
     out = []
@@ -29,10 +32,12 @@ def tensor_specs(values) -> list[dict]:
 
 
 def graph_entry(path: Path, precision: str = "fp32") -> dict:
+    """fp32_ops: in an int8 graph, the op types that stay fp32 because no quantised kernel exists (DeformConv)."""
     model = onnx.load(str(path), load_external_data=False)
+    kept = sorted({n.op_type for n in model.graph.node if n.op_type in FP32_ONLY_OPS}) if precision == "int8" else []
     return {"file": path.name, "sha256": file_sha256(path),
             "inputs": tensor_specs(model.graph.input), "outputs": tensor_specs(model.graph.output),
-            "precision": precision}
+            "precision": precision, "fp32_ops": kept}
 
 
 def build_manifest(out_dir: Path, cfg: ModelConfig, thresholds: TrackerThresholds, opset: int, ir_version: int,

@@ -14,11 +14,12 @@ import onnxruntime as ort
 import torch
 
 from runtime.artifacts.contract import MIN_OPSET, ROWS_AXIS, TRACK_AXIS, graph_names_io
+from export.dcn_onnx import DCN_TRANSLATION, MIN_DCN_OPSET
 from runtime.artifacts.external_data import external_tensor
 from runtime.core.errors import InputError
 from runtime.tracking.model_config import ModelConfig
 
-DEFAULT_OPSET = 18
+DEFAULT_OPSET = 18  # without deformable convolutions; with them MIN_DCN_OPSET (ONNX DeformConv)
 # torch.export may specialise a dynamic axis whose example size is 0 or 1 to that constant (the file then has a
 # fixed size where T should be); an example of 3 keeps it symbolic, and check_graph verifies the name.
 EXAMPLE_TRACKS = 3
@@ -33,7 +34,18 @@ class ExportCheckError(Exception):
     """An exported graph failed a check: a bug of the exporter or the model, not of the user's input."""
 
 
-def check_opset(opset: int) -> None:
+def default_opset(cfg: ModelConfig) -> int:
+    """The opset an export uses when none is asked for: DeformConv exists from opset 19."""
+    return MIN_DCN_OPSET if cfg.dcn_stages else DEFAULT_OPSET
+
+
+def check_opset(opset: int, cfg: ModelConfig | None = None) -> None:
+    """Refuse an opset the exporter cannot write correctly; with cfg, also one too old for its ops."""
+    if cfg is not None and cfg.dcn_stages and opset < MIN_DCN_OPSET:
+        raise InputError("<command line>", "--opset",
+                         f"{opset} is too old for this model: its deformable convolutions (config.dcn_stages "
+                         f"{list(cfg.dcn_stages)}) export as ONNX DeformConv, which needs opset {MIN_DCN_OPSET} "
+                         "or newer")
     if opset < MIN_OPSET:
         raise InputError("<command line>", "--opset",
                          f"{opset} is not supported: the dynamo exporter writes an invalid Split below opset "
@@ -51,13 +63,13 @@ def example_inputs(graphs: dict, cfg: ModelConfig, num_tracks: int = EXAMPLE_TRA
     images = torch.randint(0, 256, (v, cfg.image_height, cfg.image_width, 3), dtype=torch.uint8, generator=g)
     with torch.no_grad():
         feats = tuple(f.contiguous() for f in graphs["backbone"](images))
-    ego_to_img = torch.eye(4).repeat(v, 1, 1) + 0.1 * torch.randn(v, 4, 4, generator=g)  # [V, 4, 4]
+    model_to_img = torch.eye(4).repeat(v, 1, 1) + 0.1 * torch.randn(v, 4, 4, generator=g)  # [V, 4, 4]
     track_query = torch.randn(num_tracks, c, generator=g)  # [T, C]
     track_ref = torch.rand(num_tracks, 3, generator=g) * 0.9 + 0.05  # [T, 3]
     transform = torch.cat([torch.tensor([1.0, 0, 0, 0, 1, 0]).repeat(num_tracks, 1),
                            torch.randn(num_tracks, 3, generator=g)], dim=1)  # [T, 9]
     return {"backbone": (images,),
-            "decoder": feats + (ego_to_img, track_query, track_ref),
+            "decoder": feats + (model_to_img, track_query, track_ref),
             "lmm": (track_query, transform),
             "track_embedding": (track_query,)}
 
@@ -82,7 +94,8 @@ def export_graph(name: str, module: torch.nn.Module, args: tuple, path: Path, cf
         dynamic = (dynamic,)  # forward(*inputs) (the decoder): the specs of all inputs sit in one tuple
     torch.onnx.export(module.eval(), args, str(path), dynamo=True, opset_version=opset, external_data=False,
                       input_names=list(input_names), output_names=list(output_names),
-                      dynamic_shapes=dynamic, verbose=False, optimize=True)
+                      dynamic_shapes=dynamic, verbose=False, optimize=True,
+                      custom_translation_table=DCN_TRANSLATION)  # the project's DCNv2 op -> DeformConv
     model = onnx.load(str(path))
     if name in _ROW_AXIS:
         # The exporter names the decoder's row axis after its expression ("T + 100"); the manifest says N.
@@ -169,9 +182,11 @@ def _check_runs(name: str, path: Path, cfg: ModelConfig, args: tuple, fail) -> N
                 fail(f"at T={t} the outputs have {[o.shape[0] for o in outs]} rows, expected {rows}")
 
 
-def export_graphs(model, cfg: ModelConfig, out_dir: Path, opset: int = DEFAULT_OPSET, progress=None) -> dict:
-    """Export and check the four graphs of `model` into out_dir -> {graph name: IR version of its file}."""
-    check_opset(opset)
+def export_graphs(model, cfg: ModelConfig, out_dir: Path, opset: int | None = None, progress=None) -> dict:
+    """Export and check the four graphs of `model` into out_dir -> {graph name: IR version of its file}.
+    opset None: default_opset(cfg)."""
+    opset = default_opset(cfg) if opset is None else opset
+    check_opset(opset, cfg)
     model.eval()
     graphs = model.graph_modules()
     examples = example_inputs(graphs, cfg)

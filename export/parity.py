@@ -19,7 +19,7 @@ import numpy as np
 
 from runtime.scenes.scene import Scene
 from runtime.tracking.graphs import Graphs, feature_names
-from runtime.tracking.preprocess import preprocess_frame
+from runtime.tracking.preprocess import model_to_world, preprocess_frame
 from runtime.tracking.suppression import duplicates, row_scores
 from runtime.tracking.thresholds import TrackerThresholds
 from runtime.tracking.tracker import Tracker
@@ -114,7 +114,7 @@ def call_graph(graphs: Graphs, graph: str, inputs: dict) -> dict:
         return dict(zip(feature_names(len(feats)), feats))
     if graph == "decoder":
         feats = [inputs[n] for n in feature_names(int(graphs.config["fpn_levels"]))]
-        out = graphs.decoder(feats, inputs["ego_to_img"], inputs["track_query"], inputs["track_ref"])
+        out = graphs.decoder(feats, inputs["model_to_img"], inputs["track_query"], inputs["track_ref"])
         return {f.name: getattr(out, f.name) for f in dataclasses.fields(out)}
     if graph == "lmm":
         return {"moved_query": graphs.lmm(inputs["query"], inputs["transform"])}
@@ -242,7 +242,8 @@ def threshold_flips(track_ids: np.ndarray, eager_logits: np.ndarray, onnx_logits
 
 def _duplicate_flips(track_ids, eager_logits, onnx_logits, eager_boxes, onnx_boxes, num_queries: int,
                      th: TrackerThresholds) -> list[str]:
-    """The rows that runtime.tracking.suppression.duplicates calls a duplicate in one decoder output and not in the other."""
+    """The rows that runtime.tracking.suppression.duplicates calls a duplicate in one decoder output and not in the
+    other."""
     masks = []
     for logits, boxes in ((eager_logits, eager_boxes), (onnx_logits, onnx_boxes)):
         score, label = row_scores(logits)
@@ -267,17 +268,18 @@ def stepwise(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: TrackerThres
     per_frame = []
     for i, frame in enumerate(scene.frames if frames is None else frames):
         comparer.frame = i
-        images, ego_to_img = preprocess_frame(scene, frame, eager.config)
-        tracker.predict(frame.ego_to_world, frame.timestamp_us)
+        images, model_to_img = preprocess_frame(scene, frame, eager.config)
+        pose = model_to_world(scene, frame, eager.config)
+        tracker.predict(pose, frame.timestamp_us)
         track_ids = tracker.tracks.id.copy()
-        out = tracker.decode(images, ego_to_img)
+        out = tracker.decode(images, model_to_img)
         shadow = copy.copy(tracker)  # same track state and id counter; update() replaces, never mutates
         shadow.recorder = None
         theirs = comparer.last_decoder
         shadow.update(type(out)(**theirs))
-        onnx_boxes = shadow.emit(frame.ego_to_world, frame.token)
+        onnx_boxes = shadow.emit(pose, frame.token)
         tracker.update(out)
-        eager_boxes = tracker.emit(frame.ego_to_world, frame.token)
+        eager_boxes = tracker.emit(pose, frame.token)
         problems = compare_boxes(eager_boxes, onnx_boxes)
         if problems:
             problems += threshold_flips(track_ids, out.logits, theirs["logits"], q, thresholds, out.boxes,
@@ -300,14 +302,16 @@ class _ScoreRecorder:
 
 
 def run_loop(graphs: Graphs, scene: Scene, thresholds: TrackerThresholds, frames=None) -> list[dict]:
-    """One tracker loop (the same steps as runtime.tracking.track_scene) keeping, per frame, what explains a decision."""
+    """One tracker loop (the same steps as runtime.tracking.track_scene) keeping, per frame, what explains a
+    decision."""
     rec = _ScoreRecorder()
     tracker = Tracker(graphs, thresholds, recorder=rec)
     out = []
     for frame in scene.frames if frames is None else frames:
-        images, ego_to_img = preprocess_frame(scene, frame, graphs.config)
+        images, model_to_img = preprocess_frame(scene, frame, graphs.config)
         ids_in = tracker.tracks.id.copy()
-        boxes = tracker.step(images, ego_to_img, frame.ego_to_world, frame.timestamp_us, sample_token=frame.token)
+        boxes = tracker.step(images, model_to_img, model_to_world(scene, frame, graphs.config), frame.timestamp_us,
+                             sample_token=frame.token)
         t = tracker.tracks
         out.append({"token": frame.token, "ids_in": ids_in, "logits": rec.logits, "rows": rec.boxes, "boxes": boxes,
                     "ids": t.id.copy(), "misses": t.misses.copy()})

@@ -5,6 +5,7 @@ calibration sees exactly the bytes the graph is fed at inference."""
 from __future__ import annotations
 
 import hashlib
+import logging
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -119,8 +120,16 @@ def quantize_graph(fp32_path: Path, out_path: Path, calibration: CalibrationSet,
         prepared = Path(tmp) / "prepared.onnx"
         # symbolic shape inference and onnxruntime's basic fusions, as onnxruntime recommends before quantising
         quant_pre_process(str(fp32_path), str(prepared))
-        quantize_static(str(prepared), str(Path(tmp) / "int8.onnx"), _FrameReader(calibration, config, progress),
-                        quant_format=QuantFormat.QDQ, per_channel=True, activation_type=QuantType.QUInt8,
-                        weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
-                        extra_options={"CalibStridedMinMax": _stride(len(calibration.picks))})
+        # A BatchNormalization that cannot fold into a DeformConv (which stays fp32) makes the quantiser warn that
+        # its per-channel axis does not exist, and leave it fp32; that is the intent, not the user's concern.
+        root, level = logging.getLogger(), logging.getLogger().level
+        root.setLevel(logging.ERROR)
+        try:
+            quantize_static(str(prepared), str(Path(tmp) / "int8.onnx"),
+                            _FrameReader(calibration, config, progress), quant_format=QuantFormat.QDQ,
+                            per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            calibrate_method=CalibrationMethod.MinMax,
+                            extra_options={"CalibStridedMinMax": _stride(len(calibration.picks))})
+        finally:
+            root.setLevel(level)
         shutil.move(str(Path(tmp) / "int8.onnx"), str(out_path))  # /tmp may be another file system

@@ -32,7 +32,7 @@ from runtime.evaluation.submission import write_submission
 from runtime.scenes.reader import read_scene
 from runtime.scenes.scene_dirs import find_scene_dirs
 from runtime.tracking.graphs import DecoderOutput
-from runtime.tracking.preprocess import preprocess_frame
+from runtime.tracking.preprocess import model_to_world, preprocess_frame
 from runtime.tracking.thresholds import TrackerThresholds
 from runtime.tracking.tracker import Tracker
 from startrack_model.aux_head import DenseAuxHead, heatmap_proposals, load_aux_head
@@ -93,7 +93,8 @@ def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Pa
         for scene, frames, feats in per_scene:
             tracker = Tracker(WithProposals(model, feats, *proposals) if proposals else CachedBackbone(model, feats),
                               th)
-            results = {fr.token: tracker.step(images, e2i, fr.ego_to_world, fr.timestamp_us, sample_token=fr.token)
+            results = {fr.token: tracker.step(images, e2i, model_to_world(scene, fr, graphs.config), fr.timestamp_us,
+                                              sample_token=fr.token)
                        for fr, (images, e2i) in zip(scene.frames, frames)}
             paths.append(tmp / f"{scene.name}.json")
             write_submission(paths[-1], results)

@@ -14,7 +14,7 @@ from runtime.scenes.nuscenes_names import TRACKING_CLASSES
 from runtime.scenes.reader import read_scene
 from runtime.scenes.scene import Box, Scene
 from runtime.tracking.model_config import BOX_CODE_SIZE, ModelConfig
-from runtime.tracking.preprocess import frame_projections, preprocess_frame
+from runtime.tracking.preprocess import frame_projections, model_to_world, preprocess_frame
 
 
 @dataclass(frozen=True)
@@ -40,8 +40,9 @@ class ClipFrame:
 
 
 def frame_targets(boxes: list[Box], ego_to_world: np.ndarray, pc_range) -> FrameTargets:
-    """World-frame annotations -> ego-frame box codes. Kept: boxes with points (num_pts > 0, what a camera can
-    see) whose centre lies strictly inside pc_range in x, y and z (the only centres the sigmoid head can reach)."""
+    """World-frame annotations -> box codes in the model frame (ego_to_world: that frame's pose). Kept: boxes with
+    points (num_pts > 0, what a camera can see) whose centre lies strictly inside pc_range in x, y and z (the only
+    centres the sigmoid head can reach)."""
     visible = [b for b in boxes if b.num_pts > 0]
     if not visible:
         return FrameTargets(np.zeros((0, BOX_CODE_SIZE), np.float32), np.zeros(0, np.int64), ())
@@ -109,9 +110,9 @@ class ClipDataset:
             images, ego_to_img = None, frame_projections(scene, self.config_dict)
         else:
             images, ego_to_img = preprocess_frame(scene, fr, self.config_dict)
-        targets = frame_targets(scene.annotations.get(fr.token, []), fr.ego_to_world, self.config.pc_range)
-        return ClipFrame(images, ego_to_img, np.asarray(fr.ego_to_world, np.float64), int(fr.timestamp_us), targets,
-                         index)
+        pose = model_to_world(scene, fr, self.config_dict)  # the model frame: the ego's or the LiDAR's
+        targets = frame_targets(scene.annotations.get(fr.token, []), pose, self.config.pc_range)
+        return ClipFrame(images, ego_to_img, pose, int(fr.timestamp_us), targets, index)
 
     def __getitem__(self, i: int) -> list[ClipFrame]:
         si, start = self.clips[i]

@@ -15,7 +15,7 @@ from runtime.core.geometry import ego_motion, object_motion, rigid_to_9d
 from runtime.core.progress import progressbar
 from runtime.scenes.reader import read_scene
 from runtime.scenes.scene import Scene
-from runtime.tracking.preprocess import preprocess_frame
+from runtime.tracking.preprocess import model_to_world, preprocess_frame
 from runtime.tracking.thresholds import TrackerThresholds
 from runtime.tracking.tracker import Tracker
 from startrack_model.checkpoint import load_checkpoint, save_checkpoint
@@ -58,9 +58,9 @@ def collect_pairs(model: StarTrack, scenes: list[Scene], thresholds: TrackerThre
         for scene in scenes:
             tracker = Tracker(graphs, thresholds)
             for frame in scene.frames:
-                before, prev_pose, prev_time = tracker.tracks, tracker.prev_ego_to_world, tracker.prev_timestamp_us
+                before, prev_pose, prev_time = tracker.tracks, tracker.prev_pose, tracker.prev_timestamp_us
                 images, ego_to_img = preprocess_frame(scene, frame, graphs.config)
-                tracker.step(images, ego_to_img, frame.ego_to_world, frame.timestamp_us)
+                tracker.step(images, ego_to_img, model_to_world(scene, frame, graphs.config), frame.timestamp_us)
                 if shown is not None:
                     shown.update(1)
                 if prev_pose is None or len(before) == 0:

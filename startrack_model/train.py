@@ -209,8 +209,9 @@ class ClipLoss(nn.Module):
         return dense_aux_loss(self.aux_head, feat, targets)
 
     def carry(self, tracks: TrainTracks, prev: ClipFrame, frame: ClipFrame) -> TrainTracks:
-        """runtime.tracking.tracker.Tracker.predict in torch: reference points by object then ego motion (numpy, the same
-        functions), query through the one LMM twice and the track embedding. float32, as the exported graphs."""
+        """runtime.tracking.tracker.Tracker.predict in torch: reference points by object then ego motion (numpy,
+        the same functions), query through the one LMM twice and the track embedding. float32, as the exported
+        graphs."""
         if not tracks.instances:
             return tracks
         dt = (frame.timestamp_us - prev.timestamp_us) * 1e-6

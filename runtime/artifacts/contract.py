@@ -43,17 +43,20 @@ class GraphSpec:
     inputs: tuple  # (TensorSpec, ...) in graph order
     outputs: tuple
     precision: str = "fp32"  # one of PRECISIONS
+    fp32_ops: tuple = ()  # op types an int8 graph keeps in fp32 (DeformConv), in file order
 
     def to_dict(self) -> dict:
         return {"file": self.file, "sha256": self.sha256, "inputs": [t.to_dict() for t in self.inputs],
-                "outputs": [t.to_dict() for t in self.outputs], "precision": self.precision}
+                "outputs": [t.to_dict() for t in self.outputs], "precision": self.precision,
+                "fp32_ops": list(self.fp32_ops)}
 
 
-def graph_names_io(levels: int) -> dict:
-    """graph name -> (input names, output names), the contract of runtime.tracking.graphs."""
+def graph_names_io(levels: int, projection: str = DECODER_EXTRA_INPUTS[0]) -> dict:
+    """graph name -> (input names, output names), the contract of runtime.tracking.graphs; `projection` names
+    the decoder's projection input (formats.PROJECTION_INPUT: ego_to_img before startrack.artifacts/6)."""
     feats = feature_names(levels)
     return {"backbone": (BACKBONE_INPUTS, feats),
-            "decoder": (feats + DECODER_EXTRA_INPUTS, DECODER_OUTPUTS),
+            "decoder": (feats + (projection,) + DECODER_EXTRA_INPUTS[1:], DECODER_OUTPUTS),
             "lmm": (LMM_INPUTS, LMM_OUTPUTS),
             "track_embedding": (TRACK_EMBEDDING_INPUTS, TRACK_EMBEDDING_OUTPUTS)}
 
@@ -67,7 +70,8 @@ def expected_shapes(cfg: ModelConfig) -> dict:
         out[("backbone", name)] = ("float32", (v, c, None, None))
         out[("decoder", name)] = ("float32", (v, c, None, None))
     out.update({
-        ("decoder", "ego_to_img"): ("float32", (v, 4, 4)),
+        ("decoder", "ego_to_img"): ("float32", (v, 4, 4)),  # /1 to /5
+        ("decoder", "model_to_img"): ("float32", (v, 4, 4)),
         ("decoder", "track_query"): ("float32", (t, c)),
         ("decoder", "track_ref"): ("float32", (t, 3)),
         ("decoder", "query"): ("float32", (n, c)),

@@ -22,12 +22,15 @@ from runtime.artifacts.contract import (
 from runtime.artifacts.formats import (
     CALIBRATION_KEYS,
     CALIBRATION_METHODS,
+    FORMAT_6,
     GRAPH_KEYS,
     GRAPH_KEYS_3,
+    GRAPH_KEYS_6,
     MANIFEST_FILE,
     MANIFEST_FORMATS,
     MAX_CALIBRATION_SCENES,
     PRECISIONS,
+    PROJECTION_INPUT,
     THRESHOLD_FIELDS,
     TOP_KEYS,
     TOP_KEYS_3,
@@ -39,8 +42,10 @@ from runtime.core.errors import InputError
 from runtime.core.fields import Fields, printable
 from runtime.core.strict_json import load_json
 from runtime.tracking.graphs import GRAPH_NAMES
-from runtime.tracking.model_config import ModelConfig
+from runtime.tracking.model_config import PUBLISHED_FIELDS, ModelConfig
 from runtime.tracking.thresholds import TrackerThresholds
+
+MAX_FP32_OPS = 64  # far beyond the op types of any graph
 
 
 @dataclass(frozen=True)
@@ -68,6 +73,11 @@ class Manifest:
         return {g: spec.precision for g, spec in self.graphs.items()}
 
     @property
+    def projection_input(self) -> str:
+        """The decoder's input name for the projections: model_to_img, or ego_to_img before /6."""
+        return PROJECTION_INPUT[self.format]
+
+    @property
     def variant(self) -> str:
         """"int8" when any graph is int8 (parity then compares against fp32 ONNX graphs), else "fp32"."""
         return "int8" if "int8" in self.precision.values() else "fp32"
@@ -92,7 +102,7 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
     m.no_extra(data, set(top_keys), "")
     for key in top_keys:
         m.get(data, key)
-    cfg = _read_config(m, data["config"])
+    cfg = _read_config(m, data["config"], fmt)
     thresholds = _read_thresholds(m, data["thresholds"], fmt)
     opset = m.integer(data["opset"], "opset")
     if opset < MIN_OPSET:
@@ -122,11 +132,15 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
                     checkpoint_sha256, provider, sessions, calibration)
 
 
-def _read_config(m: Fields, raw) -> ModelConfig:
+def _read_config(m: Fields, raw, fmt: str) -> ModelConfig:
     """The model config, each value checked before ModelConfig computes with it: a name, integers >= 1 (num_heads
     0 would divide by zero), and a pc_range of finite numbers with each minimum below its maximum (a NaN one
-    would normalise every reference point to NaN and cut the boxes)."""
+    would normalise every reference point to NaN and cut the boxes); from_dict checks the rest."""
     m.mapping(raw, "config")
+    if fmt != FORMAT_6:  # before /6 every model was the same kind: no published-architecture field
+        for name in PUBLISHED_FIELDS:
+            if name in raw:
+                m.fail(f"config.{name}", f"unknown field in {fmt} (added in {FORMAT_6})")
     for f in dataclasses.fields(ModelConfig):
         if f.name not in raw:
             continue  # a missing field without a default is named by from_dict
@@ -135,7 +149,7 @@ def _read_config(m: Fields, raw) -> ModelConfig:
             m.string(v, where)
         elif f.name == "pc_range":
             _check_pc_range(m, v)
-        else:
+        elif f.type == "int" and f.name != "frozen_stages":  # the choices, flags and stage lists: from_dict
             m.integer(v, where, minimum=1)
             if f.name == "fpn_levels" and v > MAX_FPN_LEVELS:
                 m.fail(where, f"expected at most {MAX_FPN_LEVELS} levels, got {v}")
@@ -187,7 +201,8 @@ def _read_tensors(m: Fields, raw, where: str, names: tuple) -> tuple:
 def _read_graph(m: Fields, g: str, raw, cfg: ModelConfig, fmt: str) -> GraphSpec:
     where = f"graphs.{g}"
     m.mapping(raw, where)
-    m.no_extra(raw, set(GRAPH_KEYS_3 if fmt in WITH_PRECISION else GRAPH_KEYS), where)
+    keys = GRAPH_KEYS_6 if fmt == FORMAT_6 else GRAPH_KEYS_3 if fmt in WITH_PRECISION else GRAPH_KEYS
+    m.no_extra(raw, set(keys), where)
     precision = "fp32"
     if fmt in WITH_PRECISION:
         precision = m.string(m.get(raw, "precision", where), f"{where}.precision")
@@ -197,9 +212,11 @@ def _read_graph(m: Fields, g: str, raw, cfg: ModelConfig, fmt: str) -> GraphSpec
     if Path(file).name != file or file in (".", ".."):
         m.fail(f"{where}.file", f"{file!r} must be a plain file name inside the artifacts directory")
     sha = m.sha(m.get(raw, "sha256", where), f"{where}.sha256")
-    in_names, out_names = graph_names_io(cfg.fpn_levels)[g]
+    fp32_ops = _read_fp32_ops(m, m.get(raw, "fp32_ops", where), where, precision) if fmt == FORMAT_6 else ()
+    in_names, out_names = graph_names_io(cfg.fpn_levels, PROJECTION_INPUT[fmt])[g]
     spec = GraphSpec(g, file, sha, _read_tensors(m, m.get(raw, "inputs", where), f"{where}.inputs", in_names),
-                     _read_tensors(m, m.get(raw, "outputs", where), f"{where}.outputs", out_names), precision)
+                     _read_tensors(m, m.get(raw, "outputs", where), f"{where}.outputs", out_names), precision,
+                     fp32_ops)
     expected = expected_shapes(cfg)
     for kind, tensors in (("inputs", spec.inputs), ("outputs", spec.outputs)):
         for i, t in enumerate(tensors):
@@ -212,6 +229,22 @@ def _read_graph(m: Fields, g: str, raw, cfg: ModelConfig, fmt: str) -> GraphSpec
             if any(e is None and not isinstance(d, int) for d, e in zip(t.shape, shape)):
                 m.fail(f"{w}.shape", f"{shape_text(t.shape)}: feature map sizes must be fixed numbers")
     return spec
+
+
+def _read_fp32_ops(m: Fields, raw, where: str, precision: str) -> tuple:
+    """/6's `fp32_ops`: the op types an int8 graph leaves in fp32 (onnxruntime cannot quantise DeformConv);
+    an fp32 graph lists none."""
+    field = f"{where}.fp32_ops"
+    if not isinstance(raw, list) or len(raw) > MAX_FP32_OPS:
+        m.fail(field, f"expected a list of at most {MAX_FP32_OPS} op types")
+    for i, op in enumerate(raw):
+        m.string(op, f"{field}[{i}]")
+        if op in raw[:i]:
+            m.fail(f"{field}[{i}]", f"{printable(op)[:40]} is listed twice")
+    if raw and precision != "int8":
+        m.fail(field, f"lists {printable(raw[0])[:40]}, but the graph is {precision}: only an int8 graph keeps "
+                      "ops in fp32")
+    return tuple(raw)
 
 
 def _read_calibration(m: Fields, raw, graphs: dict) -> dict | None:

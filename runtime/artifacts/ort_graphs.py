@@ -35,11 +35,11 @@ class OrtGraphs:
         images = np.ascontiguousarray(images, dtype=np.uint8)  # [V, H, W, 3]
         return self._run("backbone", {"images": images}, tracks=0)
 
-    def decoder(self, feats: list[np.ndarray], ego_to_img: np.ndarray, track_query: np.ndarray,
+    def decoder(self, feats: list[np.ndarray], model_to_img: np.ndarray, track_query: np.ndarray,
                 track_ref: np.ndarray) -> DecoderOutput:
         assert len(feats) == len(self._feats), (len(feats), len(self._feats))
         feed = {name: np.ascontiguousarray(f, dtype=np.float32) for name, f in zip(self._feats, feats)}
-        feed["ego_to_img"] = np.ascontiguousarray(ego_to_img, dtype=np.float32)  # [V, 4, 4]
+        feed[self.manifest.projection_input] = np.ascontiguousarray(model_to_img, dtype=np.float32)  # [V, 4, 4]
         feed["track_query"] = _rows(track_query, self._channels)  # [T, C]
         feed["track_ref"] = _rows(track_ref, 3)  # [T, 3]
         return DecoderOutput(*self._run("decoder", feed, tracks=len(feed["track_query"])))

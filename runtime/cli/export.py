@@ -16,7 +16,6 @@ from runtime.core.atomic_io import check_output, replacing_allowed
 from runtime.core.errors import InputError
 from runtime.core.progress import progressbar
 
-DEFAULT_OPSET = 18  # export.onnx_export.DEFAULT_OPSET, repeated so `--help` needs no torch
 DEFAULT_CALIBRATION_FRAMES = 32  # export.quantize.DEFAULT_CALIBRATION_FRAMES, likewise
 
 
@@ -26,8 +25,9 @@ DEFAULT_CALIBRATION_FRAMES = 32  # export.quantize.DEFAULT_CALIBRATION_FRAMES, l
 @click.option("--out", required=True, type=PATH,
               help="Artifacts directory to write; replaced whole, so it must be new, empty, or an earlier export "
                    "holding nothing else (or --force).")
-@click.option("--opset", type=int, default=DEFAULT_OPSET, show_default=True,
-              help="ONNX opset, 18 or newer (the dynamo exporter writes an invalid Split at 17).")
+@click.option("--opset", type=int, default=None,
+              help="ONNX opset, 18 or newer (the dynamo exporter writes an invalid Split at 17); a model with "
+                   "deformable convolutions needs 19 (ONNX DeformConv) [default: 18, or 19 with DCN].")
 @click.option("--precision", type=click.Choice(["fp32", "int8"]), default="fp32", show_default=True,
               help="int8: the backbone in static QDQ int8 (per-channel weights), calibrated on --calibrate; "
                    "the other graphs stay fp32.")
@@ -49,9 +49,9 @@ DEFAULT_CALIBRATION_FRAMES = 32  # export.quantize.DEFAULT_CALIBRATION_FRAMES, l
 @click.option("--score-range-scale", type=float, default=None,
               help="Written scores decay as exp(-range / this many metres), for the manifest [default: 0, off].")
 @user_errors
-def export(ckpt: str, out: str, precision: str, calibrate: str | None, calibration_frames: int | None, opset: int,
-           force: bool, birth: float | None, keep: float | None, max_misses: int | None, nms_radius: float | None,
-           score_range_scale: float | None):
+def export(ckpt: str, out: str, precision: str, calibrate: str | None, calibration_frames: int | None,
+           opset: int | None, force: bool, birth: float | None, keep: float | None, max_misses: int | None,
+           nms_radius: float | None, score_range_scale: float | None):
     """Export the four graphs (backbone, decoder, lmm, track_embedding), check each, write the manifest with
     the tracker thresholds the graphs are meant to run at."""
     check_score_options(birth=birth, keep=keep, max_misses=max_misses, nms_radius=nms_radius,
@@ -77,13 +77,16 @@ def export(ckpt: str, out: str, precision: str, calibrate: str | None, calibrati
     from runtime.tracking.thresholds import TrackerThresholds
     from startrack_model.checkpoint import load_checkpoint
 
-    check_opset(opset)
+    if opset is not None:
+        check_opset(opset)
     given = {"birth": birth, "keep": keep, "max_misses": max_misses, "nms_radius": nms_radius,
              "score_range_scale": score_range_scale}
     thresholds = TrackerThresholds(**{k: v for k, v in given.items() if v is not None})
     if not force:
         check_out_dir(out)  # an earlier export with files of the user's in it needs --force too
     model, cfg, ckpt_sha = load_checkpoint(ckpt)
+    if opset is not None:
+        check_opset(opset, cfg)  # before any file is written: 18 cannot hold a DeformConv
     logging.getLogger("torch.onnx").setLevel(logging.ERROR)  # "torchvision is not installed" and the like
     names = ("backbone", "decoder", "lmm", "track_embedding")
     forced = replacing_allowed(out) if force else contextlib.nullcontext()

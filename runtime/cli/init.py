@@ -10,7 +10,7 @@ from runtime.tracking.model_config import preset
 
 
 @click.command("init")
-@click.option("--config", "config_name", required=True, help="Model preset: tiny or paper.")
+@click.option("--config", "config_name", required=True, help="Model preset: tiny, detr3d_r101 or mutr3d_r101.")
 @click.option("--out", "out_path", required=True, type=PATH, help="Checkpoint to write (.pt).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the initial weights.")
 @user_errors

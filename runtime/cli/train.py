@@ -16,7 +16,8 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
 @click.command("train")
 @click.option("--data", required=True, type=PATH, help="A scene directory, or a folder of them (each with annotations.json).")
 @click.option("--config", "config_name", default=None,
-              help="Model preset (tiny or paper) to train from scratch; default tiny, or that of --init.")
+              help="Model preset (tiny, detr3d_r101 or mutr3d_r101) to train from scratch; default tiny, or that of "
+                   "--init.")
 @click.option("--init", "init_ckpt", default=None, type=PATH, help="Start from this checkpoint's weights, not a fresh model.")
 @click.option("--out", required=True, type=PATH, help="Checkpoint to write (.pt).")
 @click.option("--resume", is_flag=True,

@@ -119,7 +119,8 @@ def _add_scene(t: _Tables, scene: Scene, root: Path) -> None:
     log_token = token("log", name)
     t.log.append({"token": log_token, "logfile": name, "vehicle": "startrack", "date_captured": "1970-01-01",
                   "location": "startrack"})
-    calib = {LIDAR: _calibrated_sensor(t, name, LIDAR, "lidar", np.eye(4), [])}
+    lidar_to_ego = np.eye(4) if scene.lidar_to_ego is None else scene.lidar_to_ego  # a /1 scene: at the origin
+    calib = {LIDAR: _calibrated_sensor(t, name, LIDAR, "lidar", lidar_to_ego, [])}
     for cam in scene.cameras.values():
         calib[cam.name] = _calibrated_sensor(t, name, cam.name, "camera", cam.cam_to_ego,
                                              np.asarray(cam.intrinsic, dtype=float).tolist())

@@ -8,6 +8,8 @@ Conventions where nuScenes has more than our format holds:
   is up to ~0.4 m of ego motion not compensated in the projections.
 - velocity is nusc.box_velocity (centred finite difference of the annotations); where it is undefined (an
   instance annotated in one sample only, or neighbours more than 1.5 s away) it is written as 0, keeping the box.
+- lidar_to_ego is LIDAR_TOP's calibration (DETR3D and MUTR3D predict in its frame, turned about 90 degrees from
+  the ego frame); like the cameras', it must stay the same within the scene.
 - num_pts = num_lidar_pts + num_radar_pts, what the devkit filters ground truth on.
 - categories outside the 7 tracking classes (devkit's category_to_tracking_name gives None) are left out.
 """
@@ -52,6 +54,11 @@ def import_scene(nusc, scene_name: str, out_dir: str | Path, progress: bool = Tr
         raise InputError(nusc.dataroot, f"scene {scene_name}", f"first sample has none of the cameras {CAMERA_NAMES}")
     cameras = {c: _camera(nusc, samples[0]["data"][c]) for c in cam_names}
     first_calib = {c: nusc.get("sample_data", samples[0]["data"][c])["calibrated_sensor_token"] for c in cam_names}
+    if LIDAR not in samples[0]["data"]:
+        raise InputError(nusc.dataroot, f"sample {samples[0]['token']}", f"no {LIDAR} keyframe for the ego pose")
+    first_calib[LIDAR] = nusc.get("sample_data", samples[0]["data"][LIDAR])["calibrated_sensor_token"]
+    lidar_cs = nusc.get("calibrated_sensor", first_calib[LIDAR])
+    lidar_to_ego = _transform(lidar_cs["rotation"], lidar_cs["translation"])
     frames, annotations = [], {}
     bar = (progressbar(samples, label=f"importing {scene_name}") if progress
            else contextlib.nullcontext(samples))
@@ -59,18 +66,11 @@ def import_scene(nusc, scene_name: str, out_dir: str | Path, progress: bool = Tr
         for sample in items:
             images = {}
             for cam in cam_names:
-                if cam not in sample["data"]:
-                    raise InputError(nusc.dataroot, f"sample {sample['token']}", f"no {cam} keyframe")
-                sd = nusc.get("sample_data", sample["data"][cam])
-                if sd["calibrated_sensor_token"] != first_calib[cam]:
-                    raise InputError(nusc.dataroot, f"sample {sample['token']}.{cam}",
-                                     "calibration changes within the scene; the scene format has one per camera")
+                sd = _keyframe(nusc, sample, cam, first_calib[cam], "", "one per camera")
                 rel = f"images/{cam}/{Path(sd['filename']).name}"
                 _copy_image(writer, rel, Path(nusc.get_sample_data_path(sd["token"])))
                 images[cam] = rel
-            if LIDAR not in sample["data"]:
-                raise InputError(nusc.dataroot, f"sample {sample['token']}", f"no {LIDAR} keyframe for the ego pose")
-            lidar = nusc.get("sample_data", sample["data"][LIDAR])
+            lidar = _keyframe(nusc, sample, LIDAR, first_calib[LIDAR], " for the ego pose", "one for the lidar")
             pose = nusc.get("ego_pose", lidar["ego_pose_token"])
             frames.append(Frame(sample["token"], int(sample["timestamp"]),
                                 _transform(pose["rotation"], pose["translation"]), images))
@@ -87,9 +87,21 @@ def import_scene(nusc, scene_name: str, out_dir: str | Path, progress: bool = Tr
                                  np.where(np.isfinite(velocity), velocity, 0.0),
                                  int(ann["num_lidar_pts"]) + int(ann["num_radar_pts"])))
             annotations[sample["token"]] = boxes
-        writer.set_scene(scene["name"], cameras, frames)
+        writer.set_scene(scene["name"], cameras, frames, lidar_to_ego)
         writer.set_annotations(annotations)
     return Path(out_dir)
+
+
+def _keyframe(nusc, sample: dict, channel: str, calibration: str, purpose: str, held: str) -> dict:
+    """The sample's keyframe sample_data of `channel`, refused where it is missing or calibrated otherwise than
+    the scene's first sample (the scene format holds `held` calibration)."""
+    if channel not in sample["data"]:
+        raise InputError(nusc.dataroot, f"sample {sample['token']}", f"no {channel} keyframe{purpose}")
+    sd = nusc.get("sample_data", sample["data"][channel])
+    if sd["calibrated_sensor_token"] != calibration:
+        raise InputError(nusc.dataroot, f"sample {sample['token']}.{channel}",
+                         f"calibration changes within the scene; the scene format has {held}")
+    return sd
 
 
 def _find_scene(nusc, name: str) -> dict:

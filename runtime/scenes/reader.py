@@ -18,7 +18,7 @@ from runtime.scenes.scene import (
     MAX_IMAGE_PIXELS,
     MAX_IMAGE_SIDE,
     MAX_PATH_BYTES,
-    SCENE_FORMAT,
+    SCENE_FORMATS,
     Box,
     Camera,
     Frame,
@@ -144,10 +144,12 @@ def read_scene(path: str | Path, check_images: bool = True) -> Scene:
     file = root / "scene.json"
     f = Fields(file)
     data = f.mapping(load_json(file), ROOT_FIELD)
-    f.no_extra(data, {"format", "name", "cameras", "frames"}, "")
     fmt = f.get(data, "format", "")
-    if fmt != SCENE_FORMAT:
-        f.fail("format", f"unknown format {fmt!r}, expected {SCENE_FORMAT!r}")
+    if fmt not in SCENE_FORMATS:
+        f.fail("format", f"unknown format {fmt!r}, expected one of {list(SCENE_FORMATS)}")
+    v1 = fmt == SCENE_FORMATS[0]
+    f.no_extra(data, {"format", "name", "cameras", "frames"} | (set() if v1 else {"lidar_to_ego"}), "")
+    lidar_to_ego = None if v1 else f.rigid(f.get(data, "lidar_to_ego", ""), "lidar_to_ego")
     name = f.string(f.get(data, "name", ""), "name")
     cams = f.mapping(f.get(data, "cameras", ""), "cameras")
     if not cams:
@@ -167,4 +169,4 @@ def read_scene(path: str | Path, check_images: bool = True) -> Scene:
     ann_path = root / "annotations.json"
     present = ann_path.exists() or ann_path.is_symlink()  # a dangling link is reported, not taken for absence
     annotations = _read_annotations(ann_path, [fr.token for fr in frames]) if present else None
-    return Scene(root, name, cameras, frames, annotations)
+    return Scene(root, name, cameras, frames, annotations, lidar_to_ego)

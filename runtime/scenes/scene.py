@@ -9,7 +9,8 @@ import numpy as np
 
 from runtime.core.fields import key_name
 
-SCENE_FORMAT = "startrack.scene/1"
+SCENE_FORMAT = "startrack.scene/2"  # what the writer writes: /1 + the LiDAR's extrinsic
+SCENE_FORMATS = ("startrack.scene/1", SCENE_FORMAT)  # what the reader reads
 ANNOTATIONS_FORMAT = "startrack.annotations/1"
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 # Declared image sizes are bounded before any file is read: a small PNG can declare 20000x20000 and cost
@@ -54,6 +55,8 @@ class Scene:
     cameras: dict  # name -> Camera, in file order
     frames: list  # [Frame] in time order
     annotations: dict | None  # token -> [Box]
+    # [4, 4] LIDAR_TOP -> ego, the frame of a model that predicts relative to the LiDAR; None in a /1 scene
+    lidar_to_ego: np.ndarray | None = None
 
     def image_path(self, frame: Frame, cam: str) -> Path:
         return self.root / frame.images[cam]

@@ -52,9 +52,11 @@ class SceneWriter:
         shutil.copyfile(src_path, target)
         return rel_path
 
-    def set_scene(self, name: str, cameras: dict, frames: list) -> None:
+    def set_scene(self, name: str, cameras: dict, frames: list, lidar_to_ego: np.ndarray | None = None) -> None:
+        """lidar_to_ego [4, 4]: the LiDAR's extrinsic; None writes the identity (a LiDAR at the ego origin)."""
+        lidar = np.eye(4) if lidar_to_ego is None else np.asarray(lidar_to_ego, dtype=float)
         self._scene = {
-            "format": SCENE_FORMAT, "name": name,
+            "format": SCENE_FORMAT, "name": name, "lidar_to_ego": lidar.tolist(),
             "cameras": {n: {"width": int(c.width), "height": int(c.height),
                             "intrinsic": np.asarray(c.intrinsic, dtype=float).tolist(),
                             "cam_to_ego": np.asarray(c.cam_to_ego, dtype=float).tolist()}

@@ -19,7 +19,7 @@ def feature_names(levels: int) -> tuple[str, ...]:
     return tuple(f"feat{i}" for i in range(levels))  # each float32 [V, C, H_l, W_l]
 
 
-DECODER_EXTRA_INPUTS = ("ego_to_img", "track_query", "track_ref")  # [V, 4, 4], [T, C], [T, 3]
+DECODER_EXTRA_INPUTS = ("model_to_img", "track_query", "track_ref")  # [V, 4, 4], [T, C], [T, 3]
 DECODER_OUTPUTS = ("query", "ref", "logits", "boxes")  # [N, C], [N, 3], [N, K], [N, 10], N = Q + T
 LMM_INPUTS = ("query", "transform")  # [T, C], [T, 9] = 6D rotation (first two columns of R) + translation
 LMM_OUTPUTS = ("moved_query",)  # [T, C]
@@ -35,7 +35,8 @@ class DecoderOutput:
     query: np.ndarray  # [N, C] float32, the latent query carried to the next frame
     ref: np.ndarray  # [N, 3] float32, refined reference point, normalised to [0, 1] over pc_range
     logits: np.ndarray  # [N, K] float32, class logits (sigmoid gives scores)
-    boxes: np.ndarray  # [N, 10] float32, [cx, cy, cz (metres, ego), log w, log l, log h, sin, cos, vx, vy (m/s, ego)]
+    # [N, 10] float32, [cx, cy, cz (metres), log w, log l, log h, sin, cos, vx, vy (m/s)] in the model frame
+    boxes: np.ndarray
 
 
 class Graphs(Protocol):
@@ -46,9 +47,10 @@ class Graphs(Protocol):
     def backbone(self, images: np.ndarray) -> list[np.ndarray]:
         """images uint8 [V, H, W, 3] RGB at the config's input size -> L features, each float32 [V, C, H_l, W_l]."""
 
-    def decoder(self, feats: list[np.ndarray], ego_to_img: np.ndarray, track_query: np.ndarray,
+    def decoder(self, feats: list[np.ndarray], model_to_img: np.ndarray, track_query: np.ndarray,
                 track_ref: np.ndarray) -> DecoderOutput:
-        """ego_to_img float32 [V, 4, 4] (resized intrinsics @ inv(cam_to_ego)), track_query [T, C], track_ref [T, 3]."""
+        """model_to_img float32 [V, 4, 4] (resized intrinsics @ inv(cam_to_ego) @ model_to_ego), track_query [T, C],
+        track_ref [T, 3]."""
 
     def lmm(self, query: np.ndarray, transform: np.ndarray) -> np.ndarray:
         """query float32 [T, C], transform float32 [T, 9] -> moved query [T, C]. One rigid motion per track."""

@@ -65,7 +65,7 @@ def model_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
 
 def preprocess_frame(scene: Scene, frame: Frame, config: dict,
                      threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """-> images uint8 [V, H, W, 3] RGB at (config image_height, image_width), ego_to_img float32 [V, 4, 4].
+    """-> images uint8 [V, H, W, 3] RGB at (config image_height, image_width), model_to_img float32 [V, 4, 4].
     The images are decoded in `threads` threads (default DECODE_THREADS); 1 decodes them one after another.
     The bytes are the same either way."""
     cams = camera_order(scene)
@@ -82,11 +82,32 @@ def preprocess_frame(scene: Scene, frame: Frame, config: dict,
 
 
 def frame_projections(scene: Scene, config: dict) -> np.ndarray:
-    """ego_to_img float32 [V, 4, 4] of the scene's cameras in camera_order, at the config's input size (the
-    same for every frame of a scene; preprocess_frame returns it beside the images)."""
+    """model_to_img float32 [V, 4, 4] of the scene's cameras in camera_order, at the config's input size (the
+    same for every frame of a scene; preprocess_frame returns it beside the images): the model frame (the
+    ego's, or the LiDAR's) -> image."""
     width, height = config["image_width"], config["image_height"]
-    projections = [ego_to_img(scene.cameras[cam], width, height) for cam in camera_order(scene)]
+    to_ego = model_to_ego(scene, config)
+    projections = [ego_to_img(scene.cameras[cam], width, height) @ to_ego for cam in camera_order(scene)]
     return np.stack(projections).astype(np.float32)
+
+
+def model_to_ego(scene: Scene, config: dict) -> np.ndarray:
+    """[4, 4] float64: the frame the model predicts in (config `frame`) -> ego. "ego": the identity; "lidar":
+    the scene's LiDAR extrinsic. A /1 scene has none, and is refused: nuScenes' LIDAR_TOP is turned about 90
+    degrees from the ego frame, so any guess would be silently wrong."""
+    if config.get("frame", "ego") == "ego":
+        return np.eye(4)
+    if scene.lidar_to_ego is None:
+        raise InputError(scene.root / "scene.json", "lidar_to_ego",
+                         "missing (a startrack.scene/1 scene): this model predicts in the LiDAR frame; write the "
+                         "scene as startrack.scene/2 with the LiDAR's extrinsic")
+    return np.asarray(scene.lidar_to_ego, dtype=np.float64)
+
+
+def model_to_world(scene: Scene, frame: Frame, config: dict) -> np.ndarray:
+    """[4, 4] float64: the model frame -> world at this frame. The tracker takes it as its pose: the motion it
+    derives between two frames, and the boxes it writes in the world, are then the model frame's."""
+    return np.asarray(frame.ego_to_world, dtype=np.float64) @ model_to_ego(scene, config)
 
 
 def _parallel_images(scene: Scene, frame: Frame, cams: list[str], width: int, height: int,

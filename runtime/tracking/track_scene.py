@@ -10,7 +10,7 @@ from concurrent.futures import Future, ThreadPoolExecutor, wait
 from runtime.core.progress import progressbar
 from runtime.scenes.scene import Frame, Scene
 from runtime.tracking.graphs import Graphs
-from runtime.tracking.preprocess import preprocess_frame
+from runtime.tracking.preprocess import model_to_world, preprocess_frame
 from runtime.tracking.thresholds import TrackerThresholds
 from runtime.tracking.tracker import Recorder, Tracker
 
@@ -36,11 +36,11 @@ def track_scene(graphs: Graphs, scene: Scene, thresholds: TrackerThresholds = Tr
                         else contextlib.nullcontext(None)) as pool:
         upcoming: Future | None = pool.submit(prepare, frames[0]) if pool else None
         for i, frame in enumerate(frames):
-            images, ego_to_img = upcoming.result() if pool else prepare(frame)
+            images, model_to_img = upcoming.result() if pool else prepare(frame)
             if pool and i + 1 < len(frames):
                 upcoming = pool.submit(prepare, frames[i + 1])
-            results[frame.token] = tracker.step(images, ego_to_img, frame.ego_to_world, frame.timestamp_us,
-                                                sample_token=frame.token)
+            results[frame.token] = tracker.step(images, model_to_img, model_to_world(scene, frame, graphs.config),
+                                                frame.timestamp_us, sample_token=frame.token)
             if shown is not None:
                 if pool:
                     wait([upcoming])  # the bar writes to stderr, which a decoding frame holds captured

@@ -36,46 +36,48 @@ class Tracker:
         self.tracks = TrackTable.empty(int(graphs.config["embed_dims"]))
         self.hidden = np.zeros(0, bool)  # [T] duplicates of this frame (thresholds.nms_radius): not shown
         self.next_id = 0
-        self.prev_ego_to_world: np.ndarray | None = None
+        self.prev_pose: np.ndarray | None = None
         self.prev_timestamp_us: int | None = None
         self.capped = False  # the table went over max_tracks at least once (said once on stderr)
 
-    def step(self, images: np.ndarray, ego_to_img: np.ndarray, ego_to_world: np.ndarray, timestamp_us: int,
+    def step(self, images: np.ndarray, model_to_img: np.ndarray, model_to_world: np.ndarray, timestamp_us: int,
              sample_token: str = "") -> list[dict]:
-        """images uint8 [V, H, W, 3] RGB, ego_to_img [V, 4, 4], ego_to_world [4, 4] -> emitted world boxes."""
-        self.predict(ego_to_world, timestamp_us)
-        out = self.decode(images, ego_to_img)
+        """images uint8 [V, H, W, 3] RGB, model_to_img [V, 4, 4], model_to_world [4, 4] (the pose of the frame the
+        model predicts in: the ego's, or the LiDAR's; runtime.tracking.preprocess) -> emitted world boxes."""
+        self.predict(model_to_world, timestamp_us)
+        out = self.decode(images, model_to_img)
         self.update(out)
-        return self.emit(ego_to_world, sample_token)
+        return self.emit(model_to_world, sample_token)
 
-    def predict(self, ego_to_world: np.ndarray, timestamp_us: int) -> None:
+    def predict(self, model_to_world: np.ndarray, timestamp_us: int) -> None:
         """Carry the tracks into this frame: geometric motion of the reference points (paper Eq. 3), the LMM
-        with the object transform then the ego transform (Eq. 4), then the track embedding."""
-        ego_to_world = np.asarray(ego_to_world, dtype=np.float64)
-        prev_pose, prev_time = self.prev_ego_to_world, self.prev_timestamp_us
-        self.prev_ego_to_world, self.prev_timestamp_us = ego_to_world, int(timestamp_us)
+        with the object transform then the ego transform (Eq. 4), then the track embedding. The "ego" motion is
+        that of the model frame (the ego's, or the LiDAR's, which moves rigidly with it)."""
+        pose = np.asarray(model_to_world, dtype=np.float64)
+        prev_pose, prev_time = self.prev_pose, self.prev_timestamp_us
+        self.prev_pose, self.prev_timestamp_us = pose, int(timestamp_us)
         tracks = self.tracks
         if len(tracks) == 0:
             return  # some ONNX graphs fail at size 0, and there is nothing to move
         dt = (int(timestamp_us) - prev_time) * 1e-6
         object_tf = object_motion(tracks.box[:, 8:10], dt)  # [T, 4, 4], T_{e'_t <- e_t}
-        ego_tf = ego_motion(prev_pose, ego_to_world)  # [4, 4], T_{e_{t+1} <- e'_t}
+        ego_tf = ego_motion(prev_pose, pose)  # [4, 4], T_{e_{t+1} <- e'_t}
         ref = move_reference_points(tracks.ref, object_tf, ego_tf, self.pc_range)
         query = self._lmm(tracks.query, rigid_to_9d(object_tf))
         query = self._lmm(query, np.broadcast_to(rigid_to_9d(ego_tf), (len(tracks), 9)))  # [T, 9]
         query = self._track_embedding(query)
         self.tracks = dataclasses.replace(tracks, query=query, ref=ref.astype(np.float32))
 
-    def decode(self, images: np.ndarray, ego_to_img: np.ndarray) -> DecoderOutput:
+    def decode(self, images: np.ndarray, model_to_img: np.ndarray) -> DecoderOutput:
         """Backbone then decoder over the Q detection queries and the T carried tracks."""
         images = np.ascontiguousarray(images, dtype=np.uint8)
         feats = self.graphs.backbone(images)
         names = feature_names(len(feats))
         self._record("backbone", {"images": images}, dict(zip(names, feats)))
-        inputs = {"ego_to_img": np.ascontiguousarray(ego_to_img, dtype=np.float32),
+        inputs = {"model_to_img": np.ascontiguousarray(model_to_img, dtype=np.float32),
                   "track_query": np.ascontiguousarray(self.tracks.query, dtype=np.float32),
                   "track_ref": np.ascontiguousarray(self.tracks.ref, dtype=np.float32)}
-        out = self.graphs.decoder(feats, inputs["ego_to_img"], inputs["track_query"], inputs["track_ref"])
+        out = self.graphs.decoder(feats, inputs["model_to_img"], inputs["track_query"], inputs["track_ref"])
         self._record("decoder", {**dict(zip(names, feats)), **inputs},
                      {f.name: getattr(out, f.name) for f in dataclasses.fields(out)})
         assert len(out.query) == self.num_queries + len(self.tracks), (len(out.query), len(self.tracks))
@@ -90,12 +92,13 @@ class Tracker:
                        "lowest-scoring ones are dropped", err=True)
         self.tracks, self.hidden, self.next_id = step.tracks, step.hidden, step.next_id
 
-    def emit(self, ego_to_world: np.ndarray, sample_token: str = "") -> list[dict]:
+    def emit(self, model_to_world: np.ndarray, sample_token: str = "") -> list[dict]:
         """Tracks scoring at least `keep` (less this frame's duplicates), highest score first, at most 500, as
-        world-frame submission boxes (their tracking_score with the range decay, if any)."""
+        world-frame submission boxes (their tracking_score with the range decay, if any; the range is measured
+        from the model frame's origin)."""
         shown = np.flatnonzero((self.tracks.score >= self.thresholds.keep) & ~self.hidden)
         shown = shown[np.argsort(-self.tracks.score[shown], kind="stable")][:MAX_BOXES_PER_FRAME]
-        return submission_boxes(self.tracks.select(shown), ego_to_world, sample_token,
+        return submission_boxes(self.tracks.select(shown), model_to_world, sample_token,
                                 self.thresholds.score_range_scale)
 
     def _lmm(self, query: np.ndarray, transform: np.ndarray) -> np.ndarray:

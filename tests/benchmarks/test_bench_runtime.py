@@ -33,6 +33,16 @@ def test_one_conv_counts_two_flops_per_multiply_add():
     assert graph_flops(m) == 2 * (2 * 4 * 4 * 4) * (3 * 3 * 3)
 
 
+def test_a_deform_conv_counts_its_convolution():
+    # DeformConv(X, W, offset, B, mask), opset 19: [1, 4, 6, 6] -> 5 channels, 3x3, pad 1: output [1, 5, 6, 6]
+    dcn = helper.make_node("DeformConv", ["x", "w", "offset", "", "mask"], ["y"], kernel_shape=[3, 3],
+                           pads=[1, 1, 1, 1])
+    m = model([dcn], [value("x", [1, 4, 6, 6]), value("offset", [1, 18, 6, 6]), value("mask", [1, 9, 6, 6])],
+              [value("y", None)], [weight("w", [5, 4, 3, 3])])
+    m.opset_import[0].version = 19
+    assert graph_flops(m) == 2 * (5 * 6 * 6) * (4 * 3 * 3)
+
+
 def test_a_grouped_conv_counts_only_its_group_s_inputs():
     conv = helper.make_node("Conv", ["x", "w"], ["y"], kernel_shape=[1, 1], group=2)
     m = model([conv], [value("x", [1, 6, 5, 5])], [value("y", None)], [weight("w", [8, 3, 1, 1])])

@@ -1,12 +1,13 @@
 """Each ONNX graph against its eager torch graph on identical inputs, at T = 0, 1, 2, 37 and 300 tracks, for a
-tiny-shaped and a paper-shaped model (ResNet-101, C=256, 6 layers, 300 queries; 96x176 input instead of
-1600x900), through the same OrtGraphs path the runtime takes (T = 0 included). Tolerances: export.parity's."""
+tiny-shaped model and the two published architectures (DETR3D and MUTR3D: ResNet-101 caffe with DCNv2 as ONNX
+DeformConv, C=256, 6 layers; a 160x90 input padded to 160x96 inside the graph instead of 1600x900), through the
+same OrtGraphs path the runtime takes (T = 0 included). Tolerances: export.parity's."""
 
 
 import numpy as np
 import pytest
 
-from artifact_builders import PAPER, export, make_checkpoint, make_rig, shared_tiny  # noqa: E402
+from artifact_builders import DETR3D, MUTR3D, export, make_checkpoint, make_rig, shared_tiny  # noqa: E402
 
 from export.parity import diff_stats, tolerance_for  # noqa: E402
 from runtime.artifacts.ort_graphs import OrtGraphs  # noqa: E402
@@ -17,13 +18,13 @@ from startrack_model.eager_graphs import EagerGraphs  # noqa: E402
 TRACK_COUNTS = (0, 1, 2, 37, 300)
 
 
-@pytest.fixture(scope="module", params=["tiny", "paper"])
+@pytest.fixture(scope="module", params=["tiny", "detr3d", "mutr3d"])
 def backends(request, tmp_path_factory):
     if request.param == "tiny":
         ckpt, artifacts, _ = shared_tiny(tmp_path_factory)
     else:
-        root = tmp_path_factory.mktemp("paper")
-        ckpt = make_checkpoint(root / "paper.pt", PAPER)
+        root = tmp_path_factory.mktemp(request.param)
+        ckpt = make_checkpoint(root / f"{request.param}.pt", {"detr3d": DETR3D, "mutr3d": MUTR3D}[request.param])
         artifacts = export(ckpt, root / "artifacts")
     model, _, _ = load_checkpoint(ckpt)
     return EagerGraphs(model), OrtGraphs(artifacts)

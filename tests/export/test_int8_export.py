@@ -1,8 +1,9 @@
 """`startrack export --precision int8 --calibrate`: the backbone in static QDQ int8, calibrated on a synthetic scene
-that is not the parity scene; the manifest (startrack.artifacts/5) records each graph's precision and the
+that is not the parity scene; the manifest (startrack.artifacts/6) records each graph's precision and the
 calibration, the runtime verifies both, and `startrack parity` compares the int8 graphs with the fp32 ONNX ones
 at the int8 bounds, while an fp32 artifact is still compared with eager at the fp32 ones."""
 
+import dataclasses
 import hashlib
 import json
 import shutil
@@ -10,8 +11,7 @@ from pathlib import Path
 
 import onnx
 import pytest
-
-from artifact_builders import TINY, cli, make_scene, shared_tiny  # noqa: E402
+from artifact_builders import DETR3D, TINY, as_format, cli, make_checkpoint, make_scene, shared_tiny  # noqa: E402
 
 from export.parity import DEFAULT_TOLERANCES, INT8_TOLERANCES, tolerance_for  # noqa: E402
 from runtime.artifacts.manifest import read_manifest  # noqa: E402
@@ -57,9 +57,10 @@ def edit(artifacts: Path, change) -> Path:
 def test_the_manifest_records_the_int8_backbone_and_its_calibration(built):
     ckpt, _, int8, calib, _ = built
     m = json.loads((int8 / "manifest.json").read_text())
-    assert m["format"] == "startrack.artifacts/5"
+    assert m["format"] == "startrack.artifacts/6"
     assert {g: e["precision"] for g, e in m["graphs"].items()} == {
         "backbone": "int8", "decoder": "fp32", "lmm": "fp32", "track_embedding": "fp32"}
+    assert [e["fp32_ops"] for e in m["graphs"].values()] == [[], [], [], []]  # no DeformConv in the tiny model
     scene_dir = calib / f"synth-s{CALIBRATION_SEED}-000"
     scene = json.loads((scene_dir / "scene.json").read_text())
     h = hashlib.sha256((scene_dir / "scene.json").read_bytes())
@@ -139,15 +140,7 @@ def test_a_format_2_manifest_still_reads_as_fp32_without_calibration(built, tmp_
     out = tmp_path / "fp32"
     shutil.copytree(built[1], out)
 
-    def to_format_2(m):
-        m["format"] = "startrack.artifacts/2"
-        del m["calibration"]
-        del m["thresholds"]["nms_radius"]
-        del m["thresholds"]["score_range_scale"]
-        for g in m["graphs"].values():
-            del g["precision"]
-
-    edit(out, to_format_2)
+    edit(out, lambda m: as_format(m, "startrack.artifacts/2", out))  # no precision, calibration, nms, scale
     m = read_manifest(out)
     assert (m.format, m.variant, m.calibration) == ("startrack.artifacts/2", "fp32", None)
     assert set(m.precision.values()) == {"fp32"}
@@ -207,3 +200,29 @@ def test_int8_without_calibration_scenes_is_a_one_line_usage_error(built, tmp_pa
     assert (r.returncode, r.stderr) == (2, "error: <command line>: --calibration-frames: expected an integer >= 1, "
                                            "got 0\n")
     assert not any((tmp_path / d).exists() for d in "abcd")
+
+
+def test_deformable_convolutions_stay_fp32_inside_an_int8_backbone_and_the_manifest_says_so(tmp_path):
+    """onnxruntime has no int8 DeformConv: the quantiser leaves it (and its BatchNorm) in fp32, and the manifest
+    lists it under fp32_ops. A DETR3D-layout model, small (ResNet-50 layout, 2 layers, 20 queries, C = 64)."""
+    cfg = dataclasses.replace(DETR3D, name="detr3d-int8-test", backbone_depth=50, num_layers=2, num_queries=20,
+                              embed_dims=64, ffn_dims=128, image_height=36, image_width=64)
+    ckpt = make_checkpoint(tmp_path / "d.pt", cfg)
+    r = cli("synth", "--out", tmp_path / "calib", "--scenes", 1, "--frames", 2, "--width", 64, "--height", 36,
+            "--seed", CALIBRATION_SEED)
+    assert r.returncode == 0, r.stderr
+    r = cli("export", "--ckpt", ckpt, "--out", tmp_path / "int8", "--precision", "int8", "--calibrate",
+            tmp_path / "calib")
+    assert r.returncode == 0, r.stderr
+    assert "opset 19" in r.stdout and "WARNING" not in r.stderr
+    m = json.loads((tmp_path / "int8" / "manifest.json").read_text())
+    assert {g: (e["precision"], e["fp32_ops"]) for g, e in m["graphs"].items()} == {
+        "backbone": ("int8", ["DeformConv"]), "decoder": ("fp32", []), "lmm": ("fp32", []),
+        "track_embedding": ("fp32", [])}
+    nodes = onnx.load(str(tmp_path / "int8" / "backbone.onnx")).graph.node
+    produced_by = {o: n.op_type for n in nodes for o in n.output}
+    deform = [n for n in nodes if n.op_type == "DeformConv"]
+    assert len(deform) == 9  # conv2 of the 6 + 3 blocks of stages 3 and 4
+    # each takes float inputs (dequantised, or straight from fp32 ops), none an int8 tensor
+    assert all(produced_by.get(i) != "QuantizeLinear" for n in deform for i in n.input)
+    assert read_manifest(tmp_path / "int8").graphs["backbone"].fp32_ops == ("DeformConv",)

@@ -1,6 +1,7 @@
 """`startrack export`: four self-contained checked graphs with the track axis named, and a manifest that says
 exactly what they are; bad options refused with exit 2; a failed export leaves nothing behind."""
 
+import dataclasses
 import json
 import shutil
 
@@ -11,7 +12,7 @@ import pytest
 import torch
 from onnx.external_data_helper import uses_external_data
 
-from artifact_builders import TINY, cli, shared_tiny  # noqa: E402
+from artifact_builders import DETR3D, TINY, cli, make_checkpoint, shared_tiny  # noqa: E402
 
 import export.onnx_export as onnx_export  # noqa: E402
 from export.artifacts import export_artifacts  # noqa: E402
@@ -35,7 +36,7 @@ def spec(name, dtype, shape):
 def test_manifest_describes_every_graph(exported):
     ckpt, artifacts, m = exported
     c, v = TINY.embed_dims, TINY.num_cams
-    assert m["format"] == "startrack.artifacts/5"
+    assert m["format"] == "startrack.artifacts/6"
     assert m["calibration"] is None  # fp32: nothing calibrated
     assert list(m["graphs"]) == ["backbone", "decoder", "lmm", "track_embedding"]
     feats = [spec("feat0", "float32", [v, c, 12, 22]), spec("feat1", "float32", [v, c, 6, 11]),
@@ -43,7 +44,7 @@ def test_manifest_describes_every_graph(exported):
     assert m["graphs"]["backbone"]["inputs"] == [spec("images", "uint8", [v, 96, 176, 3])]
     assert m["graphs"]["backbone"]["outputs"] == feats
     assert m["graphs"]["decoder"]["inputs"] == feats + [
-        spec("ego_to_img", "float32", [v, 4, 4]), spec("track_query", "float32", ["T", c]),
+        spec("model_to_img", "float32", [v, 4, 4]), spec("track_query", "float32", ["T", c]),
         spec("track_ref", "float32", ["T", 3])]
     assert m["graphs"]["decoder"]["outputs"] == [
         spec("query", "float32", ["N", c]), spec("ref", "float32", ["N", 3]), spec("logits", "float32", ["N", 7]),
@@ -87,7 +88,7 @@ def test_onnxruntime_runs_every_track_count_the_tracker_uses(exported):
     lmm = ort.InferenceSession(str(artifacts / "lmm.onnx"), providers=["CPUExecutionProvider"])
     decoder = ort.InferenceSession(str(artifacts / "decoder.onnx"), providers=["CPUExecutionProvider"])
     feeds = {i.name: np.zeros(i.shape, np.float32) for i in decoder.get_inputs()[:TINY.fpn_levels]}
-    feeds["ego_to_img"] = np.tile(np.eye(4, dtype=np.float32), (TINY.num_cams, 1, 1))
+    feeds["model_to_img"] = np.tile(np.eye(4, dtype=np.float32), (TINY.num_cams, 1, 1))
     for t in (0, 1, 7):
         (moved,) = lmm.run(None, {"query": np.ones((t, c), np.float32), "transform": np.ones((t, 9), np.float32)})
         assert moved.shape == (t, c)
@@ -103,6 +104,26 @@ def test_export_refuses_opset_17_before_writing_anything(exported, tmp_path):
     assert r.stderr.startswith("error: <command line>: --opset: 17 is not supported")
     assert len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+def test_a_model_with_deformable_convolutions_exports_at_opset_19_and_refuses_18(tmp_path):
+    """DeformConv exists from opset 19: the default follows the model, and an explicit 18 is one line naming
+    --opset, before anything is written. (A small DETR3D layout: ResNet-50, 2 layers, 20 queries, C = 64.)"""
+    cfg = dataclasses.replace(DETR3D, name="detr3d-opset-test", backbone_depth=50, num_layers=2, num_queries=20,
+                              embed_dims=64, ffn_dims=128, image_height=36, image_width=64)
+    ckpt = make_checkpoint(tmp_path / "d.pt", cfg)
+    r = cli("export", "--ckpt", ckpt, "--out", tmp_path / "out", "--opset", "18")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert r.stderr.startswith("error: <command line>: --opset: 18 is too old for this model: its deformable "
+                               "convolutions (config.dcn_stages [3, 4]) export as ONNX DeformConv, which needs "
+                               "opset 19 or newer")
+    assert not (tmp_path / "out").exists()
+    r = cli("export", "--ckpt", ckpt, "--out", tmp_path / "out")
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert m["opset"] == 19 and m["config"]["frame"] == "lidar"
+    ops = [n.op_type for n in onnx.load(str(tmp_path / "out" / "backbone.onnx")).graph.node]
+    assert ops.count("DeformConv") == 9 and "GridSample" not in ops
 
 
 def test_export_refuses_a_directory_it_would_destroy(exported, tmp_path):

@@ -16,16 +16,21 @@ import numpy as np
 import torch
 
 from runtime.core.geometry import make_transform, yaw_to_matrix
+from runtime.core.regular_files import file_sha256
 from runtime.scenes.nuscenes_names import CAMERA_NAMES
 from runtime.scenes.reader import read_scene
 from runtime.scenes.scene import Box, Camera, Frame
 from runtime.scenes.writer import SceneWriter
-from runtime.tracking.model_config import PRESETS, ModelConfig
+from runtime.tracking.model_config import PRESETS, PUBLISHED_FIELDS, ModelConfig
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import save_checkpoint
+from startrack_model.dcn import ModulatedDeformConv2d
 
 TINY = dataclasses.replace(PRESETS["tiny"], name="tiny-test", image_height=96, image_width=176, num_queries=20)
-PAPER = dataclasses.replace(PRESETS["paper"], name="paper-test", image_height=96, image_width=176)
+# The published architectures at a small input; 90 rows pad to 96 inside the backbone graph.
+DETR3D = dataclasses.replace(PRESETS["detr3d_r101"], name="detr3d-test", image_height=90, image_width=160,
+                             num_queries=300)
+MUTR3D = dataclasses.replace(PRESETS["mutr3d_r101"], name="mutr3d-test", image_height=90, image_width=160)
 # Another config whose graphs must not pass for TINY's: same names, other widths.
 OTHER = dataclasses.replace(TINY, name="other-test", embed_dims=64, ffn_dims=128)
 # Final-layer class bias that puts an untrained model's scores across birth (0.4) and keep (0.35) on the
@@ -48,13 +53,23 @@ def make_rig(width: int, height: int) -> dict:
 
 def make_checkpoint(path: Path, cfg: ModelConfig, seed: int = 0, class_bias: float | None = None) -> Path:
     """A freshly initialised model whose LMM and track embedding are moved off their exact-identity start
-    (an identity graph would match bit for bit and prove nothing); class_bias replaces the final layer's
-    class bias (the focal prior)."""
+    (an identity graph would match bit for bit and prove nothing), and its deformable convolutions' offsets and
+    masks off their zero start (a plain conv), with a frozen BatchNorm its residual branches scaled down (else 33
+    identity-BN blocks of a fresh ResNet-101 compound to activations in the hundreds); class_bias replaces the final layer's class bias (the focal
+    prior)."""
     torch.manual_seed(seed)
     model = build_model(cfg)
     with torch.no_grad():
         for p in list(model.lmm.parameters()) + list(model.track_embedding.parameters()):
             p.add_(0.02 * torch.randn_like(p))
+        for m in model.modules():
+            if isinstance(m, ModulatedDeformConv2d):  # offsets of a few pixels, masks away from 0.5
+                m.conv_offset.weight.normal_(0.0, 0.02)
+                m.conv_offset.bias.normal_(0.0, 1.0)
+        if cfg.frozen_bn:  # a residual branch's last BN scale small, as a trained net's: activations stay O(1)
+            for name, m in model.backbone.named_modules():
+                if name.endswith(".bn3"):
+                    m.weight.fill_(0.25)
         if class_bias is not None:
             model.decoder.heads[-1].cls_branch[-1].bias.fill_(class_bias)
     save_checkpoint(path, model, cfg, meta={"created_by": "tests", "seed": seed})
@@ -119,3 +134,43 @@ def shared_tiny(tmp_path_factory) -> tuple[Path, Path, Path]:
         make_scene(scene, TINY)
         export(ckpt, artifacts)
     return ckpt, artifacts, scene
+
+
+def legacy_decoder(artifacts) -> str:
+    """decoder.onnx with its projection input named as before /6 (ego_to_img); -> the file's new sha256."""
+    import onnx
+
+    path = artifacts / "decoder.onnx"
+    model = onnx.load(str(path))
+    for i in model.graph.input:
+        i.name = "ego_to_img" if i.name == "model_to_img" else i.name
+    for node in model.graph.node:
+        node.input[:] = ["ego_to_img" if n == "model_to_img" else n for n in node.input]
+    onnx.save_model(model, str(path))
+    return file_sha256(path)
+
+
+def as_format(m: dict, fmt: str, artifacts=None) -> dict:
+    """An export's manifest (format /6) rewritten as an older format: /1 to /5 name the decoder's projection
+    input ego_to_img (artifacts: the folder whose decoder.onnx is renamed to match), hold no fp32_ops and no
+    published-architecture config field; /1 to /4 have no score_range_scale, /1 to /3 no nms_radius, /1 and /2
+    no precision and no calibration (and /1 no max_tracks, which the caller removes)."""
+    m["format"] = fmt
+    if fmt != "startrack.artifacts/6":
+        for g in m["graphs"].values():
+            g.pop("fp32_ops")
+        for name in PUBLISHED_FIELDS:
+            m["config"].pop(name)
+        if artifacts is not None:
+            m["graphs"]["decoder"]["sha256"] = legacy_decoder(artifacts)
+            for t in m["graphs"]["decoder"]["inputs"]:
+                t["name"] = "ego_to_img" if t["name"] == "model_to_img" else t["name"]
+    if fmt not in ("startrack.artifacts/5", "startrack.artifacts/6"):
+        del m["thresholds"]["score_range_scale"]
+    if fmt not in ("startrack.artifacts/4", "startrack.artifacts/5", "startrack.artifacts/6"):
+        del m["thresholds"]["nms_radius"]
+    if fmt not in ("startrack.artifacts/3", "startrack.artifacts/4", "startrack.artifacts/5", "startrack.artifacts/6"):
+        m.pop("calibration")
+        for g in m["graphs"].values():
+            g.pop("precision")
+    return m

@@ -1,4 +1,5 @@
-"""A scripted runtime.tracking.graphs.Graphs with no model: the decoder reads the world from a script, for exact tracker tests.
+"""A scripted runtime.tracking.graphs.Graphs with no model: the decoder reads the world from a script, for exact
+tracker tests.
 
 A query encodes its object: query[:, 0] = object index + 1, query[:, 1] = 1. Track rows decode their own object
 (high score when the script shows it, low when hidden); detection rows decode each shown object that no

@@ -1,4 +1,5 @@
-"""EagerGraphs implements runtime.tracking.graphs.Graphs: numpy float32 in and out, the same numbers as the graph modules."""
+"""EagerGraphs implements runtime.tracking.graphs.Graphs: numpy float32 in and out, the same numbers as the graph
+modules."""
 
 import numpy as np
 import torch

@@ -16,6 +16,7 @@ from runtime.cli.train import train as train_command
 from runtime.core.geometry import make_transform, yaw_to_matrix
 from runtime.scenes.reader import read_scene
 from runtime.scenes.synth import write_scene
+from runtime.tracking.model_config import PRESETS
 from runtime.tracking.preprocess import preprocess_frame
 from runtime.tracking.thresholds import TrackerThresholds
 from runtime.tracking.track_table import TrackTable
@@ -75,7 +76,7 @@ def test_carried_tracks_move_exactly_as_the_inference_tracker_moves_them():
     tracker = Tracker(EagerGraphs(model))
     tracker.tracks = TrackTable(query, ref, box, np.ones(t, np.float32), np.zeros(t, np.int64), np.arange(t),
                                 np.zeros(t, np.int64))
-    tracker.prev_ego_to_world, tracker.prev_timestamp_us = pose0, 1_000_000
+    tracker.prev_pose, tracker.prev_timestamp_us = pose0, 1_000_000
     tracker.predict(pose1, 1_500_000)
 
     carried = clip_loss(model).carry(TrainTracks(torch.from_numpy(query), ref, box[:, 8:10], list("abcd")),
@@ -389,3 +390,25 @@ def test_pretrain_command_refuses_a_model_that_keeps_no_tracks(data, tmp_path):
     assert r.exit_code == 2 and len(errors) == 1 and "nothing to fit the LMM to" in errors[0], r.output
     assert "Traceback" not in r.output
     assert not (tmp_path / "lmm.pt").exists()
+
+
+@pytest.mark.parametrize("preset_name", ["detr3d_r101", "mutr3d_r101"])
+def test_a_published_architecture_trains_at_a_small_size_with_its_stem_stage_1_and_batchnorm_fixed(
+        data, tmp_path, preset_name):
+    """DETR3D's and MUTR3D's layout (caffe ResNet with DCNv2, frozen BN and stage 1, LiDAR frame; MUTR3D's FPN BN,
+    feature embeddings and size-accumulating head) at a ResNet-50 layout, 2 layers, 20 queries, C = 64, on a
+    112x64 input that the backbone graph pads to 128x64."""
+    cfg = dataclasses.replace(PRESETS[preset_name], name=f"{preset_name}-unit", backbone_depth=50, num_layers=2,
+                              num_queries=20, embed_dims=64, ffn_dims=128, image_height=64, image_width=112)
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "init.pt", build_model(cfg), cfg)
+    result = train(data=data, out=tmp_path / "out.pt", init=str(tmp_path / "init.pt"), progress=False,
+                   options=TrainOptions(steps=3, lr=1e-3, seed=0, bf16=False, clip_len=1))
+    assert result.step == 3 and all(np.isfinite(result.losses))
+    before, after = read_checkpoint(tmp_path / "init.pt")["model"], read_checkpoint(tmp_path / "out.pt")["model"]
+    changed = {key for key, value in before.items() if not torch.equal(value, after[key])}
+    fixed = [k for k in before if k.startswith(("backbone.conv1.", "backbone.bn1.", "backbone.stages.0."))
+             or (k.startswith("backbone.") and ".bn" in k) or ".downsample.1." in k]
+    assert fixed and not changed & set(fixed)
+    assert "backbone.stages.2.0.conv2.conv_offset.weight" in changed  # the deformable offsets learn
+    assert any(k.startswith("decoder.heads.") for k in changed)

@@ -162,6 +162,6 @@ def write_scene(out_root: str | Path, seed: int, index: int, frames: int, width:
             annotations[token] = annotate(scene, k, views)
             if on_frame is not None:
                 on_frame()
-        writer.set_scene(scene.name, scene.cameras, frame_list)
+        writer.set_scene(scene.name, scene.cameras, frame_list, lidar_to_ego=np.eye(4))  # the LiDAR: at the origin
         writer.set_annotations(annotations)
     return target

@@ -1,5 +1,5 @@
-"""runtime.artifacts.manifest.read_manifest: a good export verifies; each bad artifact is refused with the file and field
-(corrupted or swapped graph, hash mismatch, missing file, unknown format, manifest that contradicts itself, a
+"""runtime.artifacts.manifest.read_manifest: a good export verifies; each bad artifact is refused with the file and
+field (corrupted or swapped graph, hash mismatch, missing file, unknown format, manifest that contradicts itself, a
 config that the graphs do not have, a graph that is a link or keeps data outside itself); and at run time a graph
 that fails or returns NaN is one line naming it."""
 
@@ -10,8 +10,7 @@ import shutil
 
 import numpy as np
 import pytest
-
-from artifact_builders import OTHER, TINY, cli, shared_tiny  # noqa: E402
+from artifact_builders import OTHER, TINY, as_format, cli, shared_tiny  # noqa: E402
 
 from runtime.artifacts.manifest import read_manifest  # noqa: E402
 from runtime.artifacts.ort_graphs import OrtGraphs  # noqa: E402
@@ -55,21 +54,6 @@ def edit_manifest(artifacts, change):
     path.write_text(json.dumps(m))
 
 
-def as_format(m: dict, fmt: str) -> dict:
-    """An export's manifest (format /5) rewritten as an older format: /1 to /4 have no score_range_scale, /1 to /3
-    no nms_radius, /1 and /2 no precision and no calibration (and /1 no max_tracks, which the caller removes)."""
-    m["format"] = fmt
-    if fmt != "startrack.artifacts/5":
-        del m["thresholds"]["score_range_scale"]
-    if fmt not in ("startrack.artifacts/4", "startrack.artifacts/5"):
-        del m["thresholds"]["nms_radius"]
-    if fmt not in ("startrack.artifacts/3", "startrack.artifacts/4", "startrack.artifacts/5"):
-        m.pop("calibration")
-        for g in m["graphs"].values():
-            g.pop("precision")
-    return m
-
-
 def refused(artifacts) -> InputError:
     with pytest.raises(InputError) as e:
         read_manifest(artifacts)
@@ -83,7 +67,7 @@ def test_a_good_export_verifies_and_loads_once(good):
     assert m.opset == 18 and m.provider == "cpu"
     assert list(m.sessions) == ["backbone", "decoder", "lmm", "track_embedding"]
     assert [i.name for i in m.sessions["decoder"].get_inputs()] == [
-        "feat0", "feat1", "feat2", "ego_to_img", "track_query", "track_ref"]
+        "feat0", "feat1", "feat2", "model_to_img", "track_query", "track_ref"]
     graphs = OrtGraphs(good, threads=1)
     assert graphs.config == TINY.to_dict() and graphs.thresholds == TrackerThresholds()
 
@@ -151,18 +135,18 @@ def test_an_unknown_key_is_named_on_one_printable_line(artifacts, section, key, 
 
 
 def test_an_unknown_format_version_is_refused(artifacts):
-    edit_manifest(artifacts, lambda m: m.update(format="startrack.artifacts/6"))
+    edit_manifest(artifacts, lambda m: m.update(format="startrack.artifacts/7"))
     e = refused(artifacts)
     assert (e.file, e.field) == (str(artifacts / "manifest.json"), "format")
-    assert e.problem == ("unknown format 'startrack.artifacts/6', expected one of ['startrack.artifacts/1', "
+    assert e.problem == ("unknown format 'startrack.artifacts/7', expected one of ['startrack.artifacts/1', "
                          "'startrack.artifacts/2', 'startrack.artifacts/3', 'startrack.artifacts/4', "
-                         "'startrack.artifacts/5']")
+                         "'startrack.artifacts/5', 'startrack.artifacts/6']")
 
 
 @pytest.mark.parametrize("fmt", ["startrack.artifacts/2", "startrack.artifacts/3", "startrack.artifacts/4",
-                                 "startrack.artifacts/5"])
-def test_formats_2_to_5_state_the_track_table_size(artifacts, fmt):
-    edit_manifest(artifacts, lambda m: as_format(m, fmt)["thresholds"].update(max_tracks=7))
+                                 "startrack.artifacts/5", "startrack.artifacts/6"])
+def test_formats_2_to_6_state_the_track_table_size(artifacts, fmt):
+    edit_manifest(artifacts, lambda m: as_format(m, fmt, artifacts)["thresholds"].update(max_tracks=7))
     m = read_manifest(artifacts)
     assert m.format == fmt
     assert m.thresholds == TrackerThresholds(max_tracks=7)
@@ -180,7 +164,7 @@ def test_a_newer_field_is_stated_checked_and_absent_from_the_format_before(artif
     e = refused(artifacts)
     assert (e.field, e.problem) == (f"thresholds.{field}", f"expected metres from 0 to {limit}, got {bad}")
     edit_manifest(artifacts, lambda m: m["thresholds"].update({field: value}))
-    edit_manifest(artifacts, lambda m: as_format(m, older))
+    edit_manifest(artifacts, lambda m: as_format(m, older, artifacts))
     m = read_manifest(artifacts)
     assert m.format == older and getattr(m.thresholds, field) == 0.0 and m.thresholds == TrackerThresholds()
     edit_manifest(artifacts, lambda m: m["thresholds"].update({field: value}))  # not a field of the older format
@@ -188,9 +172,60 @@ def test_a_newer_field_is_stated_checked_and_absent_from_the_format_before(artif
     assert (e.field, e.problem) == (f"thresholds.{field}", "unknown field")
 
 
+def test_format_6_names_the_projection_input_model_to_img_and_5_ego_to_img(artifacts):
+    m = read_manifest(artifacts)
+    assert m.projection_input == "model_to_img"
+    assert [g.fp32_ops for g in m.graphs.values()] == [(), (), (), ()]
+    edit_manifest(artifacts, lambda m: as_format(m, "startrack.artifacts/5", artifacts))
+    m = read_manifest(artifacts)
+    assert m.projection_input == "ego_to_img"
+    assert [i.name for i in m.sessions["decoder"].get_inputs()][3] == "ego_to_img"
+    graphs = OrtGraphs(artifacts, threads=1)  # feeds the projections by the manifest's name
+    feats = graphs.backbone(np.zeros((6, TINY.image_height, TINY.image_width, 3), np.uint8))
+    out = graphs.decoder(feats, np.tile(np.eye(4, dtype=np.float32), (6, 1, 1)),
+                         np.zeros((0, TINY.embed_dims), np.float32), np.zeros((0, 3), np.float32))
+    assert out.boxes.shape == (TINY.num_queries, 10)
+
+
+@pytest.mark.parametrize("change, field, problem", [
+    (lambda m: m["graphs"]["backbone"].update(fp32_ops=["DeformConv"]), "graphs.backbone.fp32_ops",
+     "lists DeformConv, but the graph is fp32: only an int8 graph keeps ops in fp32"),
+    (lambda m: m["graphs"]["lmm"].update(fp32_ops="DeformConv"), "graphs.lmm.fp32_ops",
+     "expected a list of at most 64 op types"),
+    (lambda m: m["graphs"]["lmm"].pop("fp32_ops"), "graphs.lmm.fp32_ops", "missing"),
+    (lambda m: m["graphs"]["lmm"].update(fp32_ops=[3]), "graphs.lmm.fp32_ops[0]", "expected a non-empty string"),
+])
+def test_fp32_ops_are_checked(artifacts, change, field, problem):
+    edit_manifest(artifacts, change)
+    e = refused(artifacts)
+    assert (e.field, e.problem) == (field, problem)
+
+
+def test_an_int8_graph_lists_each_fp32_op_once(artifacts):
+    def twice(m):
+        m["graphs"]["backbone"].update(precision="int8", fp32_ops=["DeformConv", "DeformConv"])
+    edit_manifest(artifacts, twice)
+    e = refused(artifacts)
+    assert (e.field, e.problem) == ("graphs.backbone.fp32_ops[1]", "DeformConv is listed twice")
+
+
+@pytest.mark.parametrize("field, value", [("frame", "lidar"), ("dcn_stages", [3, 4]), ("fp32_ops", [])])
+def test_a_format_5_manifest_holds_no_field_of_6(artifacts, field, value):
+    def change(m):
+        as_format(m, "startrack.artifacts/5", artifacts)
+        (m["graphs"]["backbone"] if field == "fp32_ops" else m["config"])[field] = value
+    edit_manifest(artifacts, change)
+    e = refused(artifacts)
+    if field == "fp32_ops":
+        assert (e.field, e.problem) == ("graphs.backbone.fp32_ops", "unknown field")
+    else:
+        assert (e.field, e.problem) == (f"config.{field}", "unknown field in startrack.artifacts/5 (added in "
+                                                          "startrack.artifacts/6)")
+
+
 def test_a_format_1_manifest_is_still_read_with_the_default_table_size(artifacts):
     def to_format_1(m):
-        as_format(m, "startrack.artifacts/1")
+        as_format(m, "startrack.artifacts/1", artifacts)
         del m["thresholds"]["max_tracks"]
 
     edit_manifest(artifacts, to_format_1)
@@ -216,7 +251,7 @@ def test_a_format_1_manifest_is_still_read_with_the_default_table_size(artifacts
      "thresholds.score_range_scale", "missing"),
 ])
 def test_thresholds_must_state_every_field_of_their_format(artifacts, fmt, thresholds, field, problem):
-    edit_manifest(artifacts, lambda m: as_format(m, fmt).update(thresholds=thresholds))
+    edit_manifest(artifacts, lambda m: as_format(m, fmt, artifacts).update(thresholds=thresholds))
     e = refused(artifacts)
     assert (e.file, e.field, e.problem) == (str(artifacts / "manifest.json"), field, problem)
 

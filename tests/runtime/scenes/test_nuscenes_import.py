@@ -47,6 +47,10 @@ def _boxes(f: int, t: float) -> list:
     return out
 
 
+# nuScenes' LIDAR_TOP: about 1 m forward, 1.8 m up, its x axis turned -90 degrees from the ego's
+LIDAR_TO_EGO = make_transform(_rot(-np.pi / 2 + 0.003, 0.001, -0.002), [0.94, 0.0, 1.84])
+
+
 def _make_scene(out) -> None:
     k = np.array([[18.0, 0.0, 12.0], [0.0, 18.0, 8.0], [0.0, 0.0, 1.0]])
     optical = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # camera axes in a forward-looking ego frame
@@ -66,7 +70,7 @@ def _make_scene(out) -> None:
             token = f"sample-{f}"
             frames.append(Frame(token, 1_533_000_000_000_000 + 500_000 * f, pose, images))
             annotations[token] = _boxes(f, t)
-        w.set_scene("scene-rt", cameras, frames)
+        w.set_scene("scene-rt", cameras, frames, LIDAR_TO_EGO)
         w.set_annotations(annotations)
 
 
@@ -112,6 +116,7 @@ def test_tables_then_import_give_the_same_scene(bridge, tmp_path):
         np.testing.assert_allclose(got.intrinsic, cam.intrinsic, rtol=0, atol=1e-9)
         np.testing.assert_allclose(got.cam_to_ego, cam.cam_to_ego, rtol=0, atol=1e-9)
 
+    np.testing.assert_allclose(imported.lidar_to_ego, LIDAR_TO_EGO, rtol=0, atol=1e-9)
     assert [f.token for f in imported.frames] == [f.token for f in original.frames]
     for fo, fi in zip(original.frames, imported.frames):
         assert fi.timestamp_us == fo.timestamp_us

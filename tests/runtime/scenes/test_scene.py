@@ -78,8 +78,36 @@ def test_writer_leaves_nothing_on_failure(tmp_path):
 
 
 def test_unknown_format_version(scene_dir):
-    _edit(scene_dir / "scene.json", lambda d: d.update(format="startrack.scene/2"))
-    _expect(scene_dir, "scene.json", "format", "unknown format 'startrack.scene/2'")
+    _edit(scene_dir / "scene.json", lambda d: d.update(format="startrack.scene/3"))
+    _expect(scene_dir, "scene.json", "format", "unknown format 'startrack.scene/3'")
+
+
+def test_the_writer_writes_version_2_with_the_lidar_extrinsic(scene_dir):
+    data = json.loads((scene_dir / "scene.json").read_text())
+    assert data["format"] == "startrack.scene/2"
+    assert data["lidar_to_ego"] == np.eye(4).tolist()
+    assert np.array_equal(read_scene(scene_dir).lidar_to_ego, np.eye(4))
+
+
+def test_a_version_1_scene_is_still_read_without_a_lidar(scene_dir):
+    def to_v1(d):
+        d.update(format="startrack.scene/1")
+        d.pop("lidar_to_ego")
+    _edit(scene_dir / "scene.json", to_v1)
+    scene = read_scene(scene_dir)
+    assert scene.lidar_to_ego is None and len(scene.frames) == 3
+
+
+def test_version_1_has_no_lidar_field(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d.update(format="startrack.scene/1"))
+    _expect(scene_dir, "scene.json", "lidar_to_ego", "unknown field")
+
+
+def test_version_2_needs_a_rigid_lidar_extrinsic(scene_dir):
+    _edit(scene_dir / "scene.json", lambda d: d.pop("lidar_to_ego"))
+    _expect(scene_dir, "scene.json", "lidar_to_ego", "missing")
+    _edit(scene_dir / "scene.json", lambda d: d.update(lidar_to_ego=np.diag([2.0, 1, 1, 1]).tolist()))
+    _expect(scene_dir, "scene.json", "lidar_to_ego", "rotation part is not orthonormal")
 
 
 def test_invalid_json(scene_dir):
