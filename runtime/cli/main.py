@@ -90,3 +90,6 @@ main.add_command(train)
 from runtime.cli.demo import demo  # noqa: E402
 
 main.add_command(demo)
+from runtime.cli.import_checkpoint import import_checkpoint  # noqa: E402
+
+main.add_command(import_checkpoint)
