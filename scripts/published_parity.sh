@@ -1,13 +1,17 @@
 #!/usr/bin/env bash
 # A published architecture at full size, through the whole path a user takes (not run by the tests): import an
 # mmcv checkpoint of DETR3D's or MUTR3D's layout, export it (ResNet-101 with 26 ONNX DeformConv, opset 19), and
-# `startrack parity` eager torch against onnxruntime on 2 frames of a 1600x900 synthetic scene.
+# `startrack parity` eager torch against onnxruntime on 2 frames of a 1600x900 synthetic scene, then
+# `startrack infer` on the exported graphs.
 #
 #   bash scripts/published_parity.sh [detr3d|mutr3d] [CKPT.pth]
 #
-# Without CKPT, a random checkpoint of the published layout is made (the builder of the tests,
-# tests/helpers/published_checkpoints.py: every key and shape of the published file, weights at a trained
-# net's scales), since no published weights can be downloaded here. WORK (default runs/published-parity) holds
+# Without CKPT, a random checkpoint of the published layout is made (the builders of the tests: every key and
+# shape of the published file, tests/helpers/published_checkpoints.py, with values that keep the forward well
+# conditioned, tests/helpers/published_conditioning.py), since no published weights can be downloaded here. Its
+# deformable offsets come from the conv_offset biases alone (fractional, a few pixels, masks away from 0.5): with
+# random conv_offset weights a full-size random net is chaotic (eager float32 and float64 features then differ
+# by 50 %, so no two float32 runs agree), while with these they agree to 3e-6 of the features' scale. WORK (default runs/published-parity) holds
 # what it writes; parity's report is WORK/KIND/parity.json.
 set -euo pipefail
 
@@ -27,9 +31,15 @@ if [ -z "$CKPT" ]; then
     $PYTHON - "$HERE/../tests/helpers" "$KIND" "$CKPT.partial" <<'EOF'
 import sys
 sys.path.insert(0, sys.argv[1])
-from published_checkpoints import detr3d_state_dict, mutr3d_state_dict, save_mmcv
-build = detr3d_state_dict if sys.argv[2] == "detr3d" else mutr3d_state_dict
-save_mmcv(sys.argv[3], build("random", seed=0))
+from published_checkpoints import save_mmcv
+from published_conditioning import conditioned_state_dict
+full = dict(depth=101, width=64, layers=6, channels=256, ffn=512, levels=4, cams=6,
+            queries=900 if sys.argv[2] == "detr3d" else 300)
+sd = conditioned_state_dict(sys.argv[2], seed=0, **full)
+for key in sd:  # offsets from the biases alone (see above)
+    if key.endswith("conv_offset.weight"):
+        sd[key].zero_()
+save_mmcv(sys.argv[3], sd)
 EOF
     mv "$CKPT.partial" "$CKPT"
   fi
@@ -41,3 +51,4 @@ time $STARTRACK export --ckpt "$WORK/imported.pt" --out "$WORK/onnx" --force
   --seed 2000
 time $STARTRACK parity --ckpt "$WORK/imported.pt" --onnx "$WORK/onnx" --scene "$WORK/scene/synth-s2000-000" \
   --report "$WORK/parity.json"
+time $STARTRACK infer --onnx "$WORK/onnx" --scene "$WORK/scene/synth-s2000-000" --out "$WORK/tracks.json"
