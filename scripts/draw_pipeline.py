@@ -69,9 +69,9 @@ def draw(out: Path) -> None:
     # bottom: the track state and the motion that carries it into the next frame
     box(ax, 11.5, 2.7, 4.3, 2.2, "track table: state carried to t+1",
         "TrackTable, one row per track:\nquery [T, C]  ref [T, 3]  box [T, 10]\nscore  label  id  misses\n"
-        "+ next_id, the previous ego_to_world\n  and timestamp_us", HOST, size=10)
+        "+ next_id, the previous pose\n  and timestamp_us", HOST, size=10)
     box(ax, 12.6, 0.2, 3.2, 2.0, "4 Tracker.emit", "score >= keep, not a duplicate,\nhighest first, <= 500;"
-        "\nego -> world, tracking_score\nx exp(-range / score_range_scale)\n-> nuScenes submission boxes", HOST,
+        "\nmodel frame -> world, tracking_score\nx exp(-range / score_range_scale)\n-> nuScenes submission boxes", HOST,
         size=10)
     box(ax, 3.1, 0.6, 3.2, 2.7, "1 geometry (motion)",
         "dt from timestamp_us\nobject_tf = object_motion(vx, vy, dt)\nego_tf = ego_motion(prev pose, pose)\n"
@@ -85,8 +85,8 @@ def draw(out: Path) -> None:
 
     # data flow of frame t
     arrow(ax, (2.5, 6.9), (3.6, 6.9), label="images\nuint8\n[6, H, W, 3]", at=(2.57, 7.45), va="center")
-    arrow(ax, (1.35, 8.6), (1.35, 9.1), (8.0, 9.1), (8.0, 8.6), label="ego_to_img [6, 4, 4]  (projection "
-          "matrices, ego -> image)", at=(3.6, 9.28))
+    arrow(ax, (1.35, 8.6), (1.35, 9.1), (8.0, 9.1), (8.0, 8.6), label="model_to_img [6, 4, 4]  (projection "
+          "matrices, model frame -> image)", at=(3.6, 9.28))
     arrow(ax, (5.9, 6.9), (7.3, 6.9), label="feat0 ..\nfeat{L-1}\n[6, C,\n H_l, W_l]", at=(5.97, 7.6))
     arrow(ax, (10.4, 6.9), (11.5, 6.9), label="query\n [N, C]\nref\n [N, 3]\nlogits\n [N, K]\nboxes\n [N, 10]",
           at=(10.47, 7.65))
@@ -102,7 +102,7 @@ def draw(out: Path) -> None:
     arrow(ax, (8.85, 5.2), (8.85, 6.0), label="embedded_query\n= track_query [T, C]", at=(8.95, 5.6))
     arrow(ax, (4.7, 3.3), (4.7, 5.5), (7.7, 5.5), (7.7, 6.0), label="moved ref =\ntrack_ref [T, 3]",
           at=(4.8, 4.6))
-    arrow(ax, (0.9, 6.0), (0.9, 2.9), (3.1, 2.9), label="ego_to_world,\ntimestamp_us", at=(1.0, 4.6))
+    arrow(ax, (0.9, 6.0), (0.9, 2.9), (3.1, 2.9), label="model_to_world,\ntimestamp_us", at=(1.0, 4.6))
 
     # legend and shape key
     for i, kind in enumerate((ONNX, HOST)):
