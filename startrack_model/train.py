@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from runtime.core.atomic_io import check_path_text
 from runtime.core.errors import InputError
-from runtime.core.fields import Fields
 from runtime.core.geometry import ego_motion, move_reference_points, object_motion, rigid_to_9d
 from runtime.core.progress import progressbar
 from runtime.tracking.model_config import ModelConfig
@@ -31,6 +31,7 @@ from startrack_model.feature_cache import FeatureCache
 from startrack_model.losses import LossWeights, layer_losses
 from startrack_model.matcher import HungarianMatcher, assign_targets
 from startrack_model.model import StarTrack
+from startrack_model.train_state import Range, check_options, check_train_keys, check_train_state
 
 # --freeze groups: the paper keeps backbone + FPN fixed when adding the LMM; freezing lmm and track_embedding
 # (both start as exact identities) trains the MUTR3D baseline the LMM pretraining starts from.
@@ -79,6 +80,13 @@ class TrainOptions:
     @property
     def warmup(self) -> int:
         return min(self.warmup_steps, self.steps // 10)
+
+
+# What a saved option may hold beyond its declared type: the command's own limits, and what the loop needs.
+OPTION_RANGES = {"steps": Range(1), "lr": Range(0, open_lo=True), "weight_decay": Range(0), "warmup_steps": Range(0),
+                 "min_lr_ratio": Range(0, 1), "grad_clip": Range(0, open_lo=True), "clip_len": Range(1),
+                 "seed": Range(0), "p_drop": Range(0, 1, open_hi=True), "p_fp": Range(0, 1), "save_every": Range(1),
+                 "aux_weight": Range(0), "snapshot_every": Range(0), "dn_queries": Range(0), "dn_weight": Range(0)}
 
 
 def native_bf16(device: torch.device) -> tuple[bool, str]:
@@ -316,16 +324,47 @@ class TrainResult:
     losses: list[float]  # per step of this run, this process's clip
 
 
-def _saved_options(out: Path, raw) -> TrainOptions:
-    """The options a resumable checkpoint was trained with; one that names an option this version does not know
+def _saved_options(out: str | Path, raw) -> TrainOptions:
+    """The options a resumable checkpoint was trained with: each of the type TrainOptions declares, within
+    OPTION_RANGES, freeze naming FREEZE_GROUPS, feature_cache a usable path; one this version does not know
     (another version of startrack, or a tampered file) is refused, naming it."""
-    fields = Fields(out)
-    fields.no_extra(fields.mapping(raw, "train.options"), {f.name for f in dataclasses.fields(TrainOptions)},
-                    "train.options")
-    try:
-        return TrainOptions.from_dict(raw)
-    except (TypeError, ValueError) as e:
-        raise InputError(out, "train.options", f"not the options startrack train writes ({e})") from None
+    raw = check_options(out, raw, TrainOptions, OPTION_RANGES)
+    for i, group in enumerate(raw.get("freeze", ())):
+        if group not in FREEZE_GROUPS:
+            raise InputError(out, f"train.options.freeze[{i}]",
+                             f"unknown group {group!r:.40}, expected {sorted(FREEZE_GROUPS)}")
+    if raw.get("feature_cache") is not None:
+        try:
+            check_path_text(raw["feature_cache"], "train.options.feature_cache")
+        except InputError as e:
+            raise InputError(out, e.field, e.problem) from None
+    return TrainOptions.from_dict(raw)
+
+
+def trainable_parameters(model: StarTrack, freeze: tuple[str, ...],
+                         aux_head: DenseAuxHead | None) -> list[tuple[str, torch.Tensor]]:
+    """(name, parameter) in the order train hands them to AdamW: the model's outside the frozen groups (what
+    set_frozen returns, without changing the model), then the auxiliary head's."""
+    frozen = {id(p) for group in freeze for name in FREEZE_GROUPS[group] for p in getattr(model, name).parameters()}
+    params = [(n, p) for n, p in model.named_parameters() if p.requires_grad and id(p) not in frozen]
+    if aux_head is not None:
+        params += [(f"aux_head.{n}", p) for n, p in aux_head.named_parameters()]
+    return params
+
+
+def read_train_state(path: str | Path, raw, model: StarTrack) -> TrainOptions:
+    """The options of a checkpoint's "train" entry once every field of it (step, options, optimiser, scheduler,
+    random states, world size, auxiliary head) is what startrack train writes for `model`; raises InputError
+    naming train.<field>. Applies nothing: the state is only read."""
+    state = check_train_keys(path, raw)
+    saved = _saved_options(path, state["options"])
+    head = None
+    if saved.aux_weight > 0:
+        with torch.device("meta"):  # shapes only
+            head = DenseAuxHead(in_channels=model.config.embed_dims, num_classes=model.config.num_classes)
+    check_train_state(path, state, params=trainable_parameters(model, saved.freeze, head),
+                      aux_head=head.state_dict() if head is not None else None, steps=saved.steps)
+    return saved
 
 
 def _start(out: Path, config: ModelConfig | None, init: str | None, options: TrainOptions, resume: bool):
@@ -338,7 +377,7 @@ def _start(out: Path, config: ModelConfig | None, init: str | None, options: Tra
         if config is not None and config != cfg:
             raise InputError(out, "config", f"checkpoint holds config {cfg.name!r}, not {config.name!r}")
         state = obj["train"]
-        saved = _saved_options(out, state.get("options"))
+        saved = read_train_state(out, state, model)
         if options.steps < state["step"]:
             raise InputError("<command line>", "--steps", f"{options.steps} is below the saved step {state['step']}")
         # The precision belongs to the machine, not the run: --bf16/--no-bf16 or this machine's choice.
@@ -374,6 +413,9 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
     saved_bf16 = state["options"].get("bf16") if state is not None else None
     dist = setup_distributed()
     try:
+        if state is not None and state["world_size"] != dist.world:
+            raise InputError(out, "train.world_size",
+                             f"saved by {state['world_size']} processes, resumed by {dist.world}")
         options, precision = _resolve_bf16(options, saved_bf16, dist.device)
         aux_head = None
         if options.aux_weight > 0:
@@ -396,9 +438,6 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
         rng = np.random.default_rng([options.seed, dist.rank])
         start = 0
         if state is not None:
-            if state["world_size"] != dist.world:
-                raise InputError(out, "train.world_size",
-                                 f"saved by {state['world_size']} processes, resumed by {dist.world}")
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             rng.bit_generator.state = state["numpy_rng"][dist.rank]

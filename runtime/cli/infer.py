@@ -102,7 +102,11 @@ def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: st
     if scene_dir is not None:
         results = track_scene(graphs, read_scene(scene_dir), thresholds)
     else:
-        dirs = [str(d) for d in shard_of(find_scene_dirs(scenes), parse_shard(shard))]
+        found = find_scene_dirs(scenes)
+        dirs = [str(d) for d in shard_of(found, parse_shard(shard))]
+        if not dirs:
+            raise InputError("<command line>", "--shard", f"shard {shard} holds no scene: there are {len(found)}, "
+                             "so use fewer shards than scenes")
         read = [read_scene(d) for d in dirs]  # every scene is valid before the first is tracked
         results = _track_many(read, graphs, onnx_dir, provider, threads, thresholds, jobs)
     write_submission(out, results)

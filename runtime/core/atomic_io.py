@@ -175,7 +175,8 @@ def remove_stale_temps(target: str | Path, suffixes: Iterable[str] = ()) -> list
 # ---- file outputs -------------------------------------------------------------------------------------------
 
 def _check_file_target(target: Path, field: str) -> None:
-    """A file output replaces only a regular file (or a symbolic link, itself, that points to one)."""
+    """A file output replaces only a regular file, or a symbolic link (dangling, or to a regular file): the link
+    itself is replaced by the new file, and the file it pointed to is left as it was."""
     st = _lstat(target, field)
     if st is None or stat.S_ISREG(st.st_mode):
         return
@@ -337,7 +338,11 @@ def atomic_dir(target: str | Path, field: str = "output", force: bool = False) -
     together, the last rename wins and none fails."""
     target = _target(target, field)
     force = force or _forced_key(target) in _FORCED.get()
-    _check_dir_target(target, field, force, None)
+    for _ in range(_SWAP_TRIES):
+        if _still_replaceable(target, field, force, None):
+            break
+    else:
+        raise InputError(target, field, f"other writers kept replacing it; gave up after {_SWAP_TRIES} tries")
     _make_parent(target, field)
     remove_stale_temps(target)
     try:
@@ -366,7 +371,8 @@ def _swap_in(tmp: Path, target: Path, field: str, force: bool, trash: list[Path]
         except OSError as e:
             if e.errno not in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
                 raise InputError(target, field, f"cannot be replaced: {e.strerror}") from None
-        _check_dir_target(target, field, force, formats)
+        if not _still_replaceable(target, field, force, formats):
+            continue  # another writer swapped it while it was examined: look again
         bin_ = Path(tempfile.mkdtemp(prefix=_temp_prefix(target), suffix=".old", dir=target.parent))
         trash.append(bin_)
         try:
@@ -376,6 +382,24 @@ def _swap_in(tmp: Path, target: Path, field: str, force: bool, trash: list[Path]
         except OSError as e:
             raise InputError(target, field, f"cannot be moved aside to be replaced: {e.strerror}") from None
     raise InputError(target, field, f"other writers kept replacing it; gave up after {_SWAP_TRIES} tries")
+
+
+def _identity(path: Path, field: str) -> tuple[int, int] | None:
+    st = _lstat(path, field)
+    return None if st is None else (st.st_dev, st.st_ino)
+
+
+def _still_replaceable(target: Path, field: str, force: bool, formats: dict[str, str] | None) -> bool:
+    """_check_dir_target for a target that other writers may be swapping: True when it may be replaced, False when
+    it changed while it was examined (look again), an InputError when it is refused and stayed the same."""
+    before = _identity(target, field)
+    try:
+        _check_dir_target(target, field, force, formats)
+    except InputError:
+        if before is None or _identity(target, field) != before:
+            return False
+        raise
+    return True
 
 
 # ---- the shared check of a command's output path ------------------------------------------------------------
@@ -408,7 +432,8 @@ def check_output(path, field: str, kind: str = "file", inputs: Iterable[tuple[st
     kind "dir", replaced whole: absent, an empty directory, or one `own` = (file name, format) recognises as
     this command's earlier output; force replaces any other directory, file or link. strict (synth): an
     existing non-empty directory needs force even when recognised, and force replaces only a recognised one.
-    kind "folder", written into, never replaced: absent or a directory.
+    kind "folder", written into, never replaced: absent or a directory (not a link to one: nothing is written
+    through a link).
     inputs: (option, path) pairs of the same command; the output may neither be nor lie inside one, nor hold
     one. A command that rewrites its own input on purpose (train --resume) leaves that one out."""
     assert kind in ("file", "dir", "folder"), kind
@@ -417,9 +442,10 @@ def check_output(path, field: str, kind: str = "file", inputs: Iterable[tuple[st
     if kind == "file":
         _check_file_target(target, field)
     elif kind == "folder":
-        if os.path.lexists(target) and not os.path.isdir(target):
-            st = _lstat(target, field)
-            raise InputError(target, field, f"is a {_kind(st.st_mode)}; expected a directory to write into")
+        st = _lstat(target, field)
+        if st is not None and not stat.S_ISDIR(st.st_mode):
+            raise InputError(target, field, f"is a {_kind(st.st_mode)}; expected a directory to write into"
+                             + (" (name that directory itself)" if stat.S_ISLNK(st.st_mode) else ""))
     else:
         _check_dir_output(target, field, own, force, strict)
     for option, value in inputs:

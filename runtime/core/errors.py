@@ -13,3 +13,7 @@ class InputError(Exception):
         self.field = field
         self.problem = problem
         super().__init__(f"{self.file}: {field}: {problem}")
+
+    def __reduce__(self):
+        """Pickles by its three parts, so that an error raised in a worker process reaches the parent whole."""
+        return type(self), (self.file, self.field, self.problem)

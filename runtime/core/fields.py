@@ -45,6 +45,18 @@ class Fields:
             self.fail(field, "expected a non-empty string")
         return v
 
+    def sequence(self, v, field: str) -> list:
+        """v itself, refused unless it is a JSON list."""
+        if not isinstance(v, list):
+            self.fail(field, f"expected a list, got {_describe(v)}")
+        return v
+
+    def boolean(self, v, field: str) -> bool:
+        """v itself, refused unless it is JSON true or false (not 0, 1 or a string)."""
+        if not isinstance(v, bool):
+            self.fail(field, f"expected true or false, got {_describe(v)}")
+        return v
+
     def integer(self, v, field: str, minimum: int | None = None, maximum: int | None = None) -> int:
         if isinstance(v, bool) or not isinstance(v, int):
             self.fail(field, f"expected an integer, got {v!r:.40}")
@@ -67,6 +79,14 @@ class Fields:
             if problem:
                 self.fail(field, f"expected numbers of shape {list(shape)}: {problem}")
         return np.array(values, dtype=np.float64).reshape(shape)
+
+    def quaternion(self, v, field: str, tolerance: float = 1e-3) -> np.ndarray:
+        """4 finite numbers (w, x, y, z) whose norm is 1 within `tolerance` -> float64 array [4]."""
+        q = self.array(v, field, (4,))
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > tolerance:
+            self.fail(field, f"quaternion norm {norm:.4f} is not 1")
+        return q
 
     def rigid(self, v, field: str) -> np.ndarray:
         m = self.array(v, field, (4, 4))

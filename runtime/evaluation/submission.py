@@ -62,9 +62,15 @@ def merge_results(parts: Iterable[tuple[str | Path, Mapping]]) -> dict:
 
 
 def read_submissions(paths: Iterable[str | Path]) -> dict:
-    """Several submission files (e.g. shards of one split) -> one submission: meta from the first, results
-    merged by merge_results."""
+    """Several submission files (e.g. shards of one split) -> one submission: their meta, which must be the same
+    in every part, and the results merged by merge_results."""
     parts = [(p, read_submission(p)) for p in paths]
+    first_path, first = parts[0]
+    for path, sub in parts[1:]:
+        for key in sorted(set(first["meta"]) | set(sub["meta"])):
+            if sub["meta"].get(key) != first["meta"].get(key):
+                raise _error(path, f"meta.{key}", f"{sub['meta'].get(key)!r} here but {first['meta'].get(key)!r} in "
+                             f"{first_path}: parts of one submission must have the same meta")
     return {"meta": parts[0][1]["meta"], "results": merge_results((p, sub["results"]) for p, sub in parts)}
 
 

@@ -5,6 +5,7 @@ import json
 import cv2
 from artifact_builders import STRADDLE_BIAS, TINY, cli, export, make_checkpoint
 
+from runtime.cli.demo import SHIPPED
 from runtime.evaluation.submission import read_submission
 
 
@@ -25,14 +26,27 @@ def test_demo_tracks_scores_and_renders_a_held_out_scene(tmp_path):
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
 
 
-def test_demo_that_tracks_nothing_exits_1_after_writing_the_empty_tracks(tmp_path):
+def test_demo_that_tracks_nothing_exits_1_after_replacing_an_earlier_demo_whole(tmp_path):
+    r = cli("demo", "--onnx", SHIPPED, "--out", tmp_path / "demo", "--frames", "4", "--no-video")
+    assert r.returncode == 0 and (tmp_path / "demo" / "metrics.json").is_file(), r.stderr
     artifacts = export(make_checkpoint(tmp_path / "x.pt", TINY), tmp_path / "art")  # untrained: scores ~0.01
     r = cli("demo", "--onnx", artifacts, "--out", tmp_path / "demo", "--frames", "2", "--no-video")
     assert r.returncode == 1, r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("error: the model tracked nothing")
     results = read_submission(tmp_path / "demo" / "tracks.json")["results"]
     assert len(results) == 2 and not any(results.values())
-    assert not (tmp_path / "demo" / "metrics.json").exists()
+    assert sorted(p.name for p in (tmp_path / "demo").iterdir()) == ["scenes", "tracks.json"]  # no old metrics
+    assert sorted(p.name for p in (tmp_path / "demo" / "scenes").iterdir()) == ["synth-s1000-000"]
+    assert len(json.loads((tmp_path / "demo" / "scenes" / "synth-s1000-000" / "scene.json").read_text())["frames"]) == 2
+
+
+def test_demo_refuses_a_folder_holding_other_files_and_leaves_it(tmp_path):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    r = cli("demo", "--out", tmp_path / "mine", "--frames", "2", "--no-video")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "--out: holds files that a demo does not write" in r.stderr
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
 
 
 def test_demo_without_artifacts_says_so_in_one_line(tmp_path):

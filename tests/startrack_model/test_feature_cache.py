@@ -116,8 +116,9 @@ def test_a_cache_of_another_autocast_is_refused_and_a_format_1_cache_is_read_by_
     with pytest.raises(InputError, match="fingerprint"):
         FeatureCache(tmp_path / "cache", frozen_model(5), dataset.frame_keys)
     info_path.write_text(json.dumps(old))  # /2 without autocast: not what startrack writes
-    with pytest.raises(InputError, match="fingerprint"):
+    with pytest.raises(InputError) as e:
         FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys)
+    assert (e.value.file, e.value.field) == (str(info_path), "autocast")
 
 
 def test_a_resume_in_the_other_autocast_is_one_line_naming_the_cache_and_writes_nothing(data, tmp_path):

@@ -4,14 +4,17 @@ same bytes however it is split up, on the shipped model (onnxruntime only)."""
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from damage import corrupt_jpeg
 
 from runtime.cli.infer import parse_shard, shard_of
 from runtime.core.errors import InputError
+from runtime.evaluation.submission import DEFAULT_META, write_submission
 from runtime.scenes.synth import write_scene
 
 SHIPPED = Path(__file__).resolve().parents[3] / "artifacts" / "tiny"
@@ -85,3 +88,38 @@ def test_shards_are_disjoint_and_cover_the_split():
     assert parse_shard(None) == (0, 1) and parse_shard("3/4") == (3, 4)
     with pytest.raises(InputError):
         parse_shard("4/4")
+
+
+def test_a_broken_scene_in_a_pool_of_jobs_is_the_line_of_one_job(split, tmp_path):
+    broken = tmp_path / "split"
+    shutil.copytree(split, broken)
+    scene = sorted(broken.iterdir())[1]
+    image = sorted(scene.rglob("*.jpg"))[0]
+    corrupt_jpeg(image)
+    lines = {}
+    for jobs in ("1", "2"):
+        r = startrack("infer", "--onnx", SHIPPED, "--scenes", broken, "--threads", "1", "--oversubscribe",
+                      "--jobs", jobs, "--out", tmp_path / f"x{jobs}.json")
+        told = [line for line in r.stderr.splitlines() if not line.startswith("scenes: ")]  # less the progress
+        assert r.returncode == 2 and len(told) == 1, r.stderr
+        lines[jobs] = told[0]
+        assert not (tmp_path / f"x{jobs}.json").exists()
+    assert lines["2"] == lines["1"] and lines["1"].startswith(f"error: {image}: frames[0].images.")
+
+
+def test_a_shard_without_a_scene_is_refused(split, tmp_path):
+    r = startrack("infer", "--onnx", SHIPPED, "--scenes", split, "--shard", "5/10", "--out", tmp_path / "x.json")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "--shard: shard 5/10 holds no scene: there are 3" in r.stderr
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_merge_refuses_parts_whose_meta_differ(tmp_path):
+    write_submission(tmp_path / "a.json", {"t1": []})
+    write_submission(tmp_path / "b.json", {"t2": []}, meta={**DEFAULT_META, "use_lidar": True})
+    r = startrack("merge", tmp_path / "a.json", tmp_path / "b.json", "--out", tmp_path / "m.json")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert f"{tmp_path / 'b.json'}: meta.use_lidar: True here but False in {tmp_path / 'a.json'}" in r.stderr
+    assert not (tmp_path / "m.json").exists()
+    write_submission(tmp_path / "c.json", {"t3": []})
+    assert startrack("merge", tmp_path / "a.json", tmp_path / "c.json", "--out", tmp_path / "m.json").returncode == 0

@@ -66,6 +66,27 @@ def test_a_file_output_refuses_a_directory_and_a_link_to_a_fifo(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["dir", "fifo", "link"] and (tmp_path / "fifo").is_fifo()
 
 
+
+def test_a_link_at_a_file_output_is_replaced_itself_and_never_written_through(tmp_path):
+    (tmp_path / "theirs.json").write_text("theirs")
+    (tmp_path / "out.json").symlink_to(tmp_path / "theirs.json")
+    (tmp_path / "gone.json").symlink_to(tmp_path / "nothing.json")
+    write_bytes_atomic(tmp_path / "out.json", b"new")
+    write_bytes_atomic(tmp_path / "gone.json", b"new")
+    for name in ("out.json", "gone.json"):
+        assert not (tmp_path / name).is_symlink() and (tmp_path / name).read_bytes() == b"new"
+    assert (tmp_path / "theirs.json").read_text() == "theirs" and not (tmp_path / "nothing.json").exists()
+
+
+def test_a_folder_output_is_not_written_through_a_link(tmp_path):
+    (tmp_path / "real").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    with pytest.raises(InputError) as e:
+        check_output(tmp_path / "link", "--out", kind="folder")
+    assert (e.value.field, e.value.problem) == (
+        "--out", "is a symbolic link; expected a directory to write into (name that directory itself)")
+    assert check_output(tmp_path / "real", "--out", kind="folder") == tmp_path / "real"
+
 def test_a_fifo_that_appears_while_writing_is_not_replaced(tmp_path):
     target = tmp_path / "out.json"
     with pytest.raises(InputError):
@@ -263,6 +284,37 @@ def test_a_writer_whose_target_was_moved_away_under_it_does_not_fail(tmp_path, m
     b.join(10)
     assert errors == [] and _writer_of(target) == "B" and os.listdir(tmp_path) == ["art"]
 
+
+
+@pytest.mark.parametrize("gap", [1, 2])
+def test_a_writer_examining_the_target_while_another_moves_it_away_does_not_fail(tmp_path, monkeypatch, gap):
+    """A has listed the old output's files and not yet opened its format file, when B moves it aside (and stops
+    before putting its own in place): in A's first look at the target (gap 1, before writing) or in its second
+    (gap 2, when its rename finds the target taken). Before: A read no format file and refused the target as "a
+    directory this program did not write". Now A looks again and succeeds; then B finishes and wins."""
+    target = _old_output(tmp_path)
+    gate_b = _Interleave(monkeypatch, target, "B", "after_move_aside")
+    errors = []
+    b = _writer(target, "B", errors)
+    real_read = atomic_io._read_format
+    reads = []
+
+    def read_format(path):
+        if threading.current_thread().name == "A" and Path(path).parent == target:
+            reads.append(path)
+            if len(reads) == gap:  # the gap: A listed the target's files, B now moves the target away
+                b.start()
+                assert gate_b.reached.wait(10)
+        return real_read(path)
+
+    monkeypatch.setattr(atomic_io, "_read_format", read_format)
+    a = _writer(target, "A", errors)
+    a.start()
+    a.join(10)
+    assert len(reads) >= gap and errors == [] and _writer_of(target) == "A"
+    gate_b.release.set()
+    b.join(10)
+    assert errors == [] and _writer_of(target) == "B" and os.listdir(tmp_path) == ["art"]
 
 # ---- the shared output check --------------------------------------------------------------------------------
 

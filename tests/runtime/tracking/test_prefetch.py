@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from damage import corrupt_jpeg
 
 from runtime.artifacts.ort_graphs import OrtGraphs
 from runtime.core.errors import InputError
@@ -48,14 +49,6 @@ def test_prefetch_gives_the_same_tracks(scene_dir, graphs):
     off = track_scene(graphs, scene, LOW, progress=False, prefetch=False)
     assert list(on) == [f.token for f in scene.frames] and all(on.values())
     assert on == off
-
-
-def corrupt_jpeg(path: Path) -> None:
-    """Damage the entropy-coded data, not the header: read_scene accepts it, libjpeg decodes it grey and warns."""
-    data = bytearray(path.read_bytes())
-    for i in range(data.index(b"\xff\xda") + 40, len(data) - 10, 37):
-        data[i] ^= 0x55
-    path.write_bytes(bytes(data))
 
 
 @pytest.mark.parametrize("prefetch", [True, False])
