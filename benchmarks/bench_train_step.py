@@ -46,13 +46,13 @@ def time_steps(ckpt: str, dataset: ClipDataset, clips: list[int], freeze: tuple,
     if cache is not None:  # fill: the first epoch's cost, not timed
         for i in clips:
             with torch.no_grad():
-                loss_fn(dataset[i], np.random.default_rng(0))
+                loss_fn([dataset[i]], np.random.default_rng(0))
     rng = np.random.default_rng(0)
     seconds = []
     for i in clips:
         start = time.perf_counter()
         opt.zero_grad(set_to_none=True)
-        loss, _ = loss_fn(dataset[i], rng)  # the clip's images are read inside the timed step, as in training
+        loss, _ = loss_fn([dataset[i]], rng)  # the clip's images are read inside the timed step, as in training
         loss.backward()
         opt.step()
         seconds.append(time.perf_counter() - start)

@@ -19,6 +19,7 @@ from startrack_model.builder import build_model
 from startrack_model.model import StarTrack
 
 CHECKPOINT_FORMAT = "startrack.checkpoint/1"
+HALF_FORMAT = "startrack.checkpoint-half/1"  # a model-only copy in float16, for carrying (save_half_checkpoint)
 _KEYS = {"format", "config", "model", "meta"}
 _OPTIONAL_KEYS = {"train"}  # optimiser/scheduler state for --resume, left to the trainer
 MAX_PICKLE_BYTES = 64 << 20  # the archive's data.pkl: names, config, meta and tensor records, never the weights
@@ -100,9 +101,10 @@ def _check_meta(path: Path, value, field: str = "meta", depth: int = 0) -> None:
         raise InputError(path, field, f"expected a plain JSON-like value, got {type(value).__name__}")
 
 
-def read_checkpoint(path: str | Path) -> dict:
+def read_checkpoint(path: str | Path, fmt: str = CHECKPOINT_FORMAT) -> dict:
     """The validated checkpoint dict with "config" as a ModelConfig; raises InputError naming file and field.
-    Tensors are memory-mapped, so their bytes are only read once their shapes match what the config builds."""
+    Tensors are memory-mapped, so their bytes are only read once their shapes match what the config builds.
+    fmt: the format expected (HALF_FORMAT for a float16 copy)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file", "not found (expected a startrack checkpoint)")
@@ -113,8 +115,8 @@ def read_checkpoint(path: str | Path) -> dict:
         raise InputError(path, "file", f"not a weights-only checkpoint ({type(e).__name__})") from None
     if not isinstance(obj, dict):
         raise InputError(path, "file", "not a weights-only checkpoint (expected a mapping at the top level)")
-    if obj.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(path, "format", f"expected {CHECKPOINT_FORMAT!r}, got {obj.get('format')!r}")
+    if obj.get("format") != fmt:
+        raise InputError(path, "format", f"expected {fmt!r}, got {obj.get('format')!r}")
     missing = sorted(_KEYS - set(obj))
     if missing:
         raise InputError(path, missing[0], "missing")
@@ -170,3 +172,38 @@ def load_checkpoint(path: str | Path) -> tuple[StarTrack, ModelConfig, str]:
     model = build_model(cfg, source=str(path))
     model.load_state_dict(obj["model"], strict=True)
     return model.eval(), cfg, digest
+
+
+def save_half_checkpoint(src: str | Path, dst: str | Path) -> None:
+    """A model-only copy of the checkpoint src with its floating-point tensors in float16 (half the bytes), to carry
+    a checkpoint off a machine that lets only small files out; expand_half_checkpoint makes it an ordinary one."""
+    model, cfg, _ = load_checkpoint(src)
+    half = {}
+    for key, value in model.state_dict().items():
+        value = value.detach().cpu()
+        if value.is_floating_point():
+            value = value.to(torch.float16)
+            if not bool(torch.isfinite(value).all()):
+                raise InputError(src, f"model.{key}", "holds values beyond float16's range; keep the float32 file")
+        half[key] = value.clone()
+    obj = {"format": HALF_FORMAT, "config": cfg.to_dict(), "model": half,
+           "meta": dict(read_checkpoint(src)["meta"], half_of=Path(src).name)}
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    write_bytes_atomic(dst, buf.getvalue())
+
+
+def expand_half_checkpoint(src: str | Path, dst: str | Path) -> None:
+    """The float16 copy src (save_half_checkpoint) -> an ordinary model-only checkpoint dst in float32, checked key
+    by key as load_checkpoint checks one."""
+    src = Path(src)
+    obj = read_checkpoint(src, fmt=HALF_FORMAT)
+    cfg = obj["config"]
+    for key, value in obj["model"].items():
+        if value.is_floating_point() and value.dtype != torch.float16:
+            raise InputError(src, f"model.{key}", f"expected dtype torch.float16, got {value.dtype}")
+    state = {k: v.float() if v.is_floating_point() else v for k, v in obj["model"].items()}
+    _check_state(src, cfg, state)
+    model = build_model(cfg, source=str(src))
+    model.load_state_dict(state, strict=True)
+    save_checkpoint(dst, model, cfg, meta=obj["meta"])

@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import time
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -67,6 +68,8 @@ class TrainOptions:
     dn_weight: float = 1.0
     # Directory of the backbone feature cache (startrack_model.feature_cache); needs "backbone" in freeze.
     feature_cache: str | None = None
+    # Clips a step and process: their backbone runs as one batch, their losses are averaged.
+    batch: int = 1
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -86,7 +89,8 @@ class TrainOptions:
 OPTION_RANGES = {"steps": Range(1), "lr": Range(0, open_lo=True), "weight_decay": Range(0), "warmup_steps": Range(0),
                  "min_lr_ratio": Range(0, 1), "grad_clip": Range(0, open_lo=True), "clip_len": Range(1),
                  "seed": Range(0), "p_drop": Range(0, 1, open_hi=True), "p_fp": Range(0, 1), "save_every": Range(1),
-                 "aux_weight": Range(0), "snapshot_every": Range(0), "dn_queries": Range(0), "dn_weight": Range(0)}
+                 "aux_weight": Range(0), "snapshot_every": Range(0), "dn_queries": Range(0), "dn_weight": Range(0),
+                 "batch": Range(1)}
 
 
 def native_bf16(device: torch.device) -> tuple[bool, str]:
@@ -127,8 +131,21 @@ class TrainTracks:
                    [])
 
 
+@dataclass
+class _ClipRun:
+    """One clip's running sums and carried tracks inside ClipLoss.forward."""
+
+    tracks: TrainTracks
+    total: torch.Tensor | float = 0.0
+    cls: float = 0.0
+    box: float = 0.0
+    aux: float = 0.0
+    dn: float = 0.0
+    objects: int = 0
+
+
 class ClipLoss(nn.Module):
-    """forward(clip, rng) -> (loss, stats): the whole clip's loss, a module so DDP can wrap it."""
+    """forward(clips, rng) -> (loss, stats): a batch of clips' loss, a module so DDP can wrap it."""
 
     def __init__(self, model: StarTrack, *, matcher: HungarianMatcher, weights: LossWeights, p_drop: float,
                  p_fp: float, bf16: bool, aux_head: DenseAuxHead | None = None, aux_weight: float = 0.0,
@@ -148,58 +165,80 @@ class ClipLoss(nn.Module):
         self.dn_weight = dn_weight
         self.feature_cache = feature_cache
 
-    def forward(self, clip: list[ClipFrame], rng: np.random.Generator) -> tuple[torch.Tensor, dict]:
-        """Loss = mean over frames of the sum over decoder layers of focal + L1; stats are floats."""
+    def forward(self, clips: list[list[ClipFrame]], rng: np.random.Generator) -> tuple[torch.Tensor, dict]:
+        """Loss of a batch of clips = mean over clips of the mean over frames of the sum over decoder layers of
+        focal + L1; stats are floats, averaged the same way. Frame k of every clip goes through the backbone as
+        one batch; the clips' decoders, matching and random draws follow clip after clip."""
         device = next(self.model.parameters()).device
-        tracks = TrainTracks.empty(self.model.config.embed_dims, device)
-        total, cls_sum, box_sum, aux_sum, dn_sum, objects = 0.0, 0.0, 0.0, 0.0, 0.0, 0
-        for k, frame in enumerate(clip):
-            if k:
-                tracks = self.carry(tracks, clip[k - 1], frame)
-            n_match = self.num_queries + len(tracks.instances)
-            dn = (make_denoising_queries(frame.targets.boxes, self.pc_range, rng, max_queries=self.dn_queries)
-                  if self.dn_queries else None)
-            dn_ref = mask = None
-            if dn is not None and dn.groups:
-                dn_ref = torch.from_numpy(dn.ref).to(device)
-                mask = denoising_attention_mask(n_match, len(frame.targets), dn.groups).to(device)
+        runs = [_ClipRun(TrainTracks.empty(self.model.config.embed_dims, device)) for _ in clips]
+        for k in range(len(clips[0])):
+            frames = [clip[k] for clip in clips]
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.bf16):
-                feats = self.features(frame, device)
-                out = self.model.decode(feats, torch.from_numpy(frame.ego_to_img).to(device),
-                                        tracks.query, torch.from_numpy(tracks.ref).to(device), dn_ref, mask)
-                if self.aux_head is not None:
-                    aux = self.aux_weight * self.dense_loss(feats[0], frame)
-                    total = total + aux
-                    aux_sum += float(aux.detach())
-            gt_labels = torch.from_numpy(frame.targets.labels).to(device)
-            gt_boxes = torch.from_numpy(frame.targets.boxes).to(device)
-            if dn_ref is not None:
-                dn_target = torch.from_numpy(dn.target).to(device)
-                for d in range(out.logits.shape[0]):
-                    cls, box = layer_losses(out.logits[d, n_match:], out.boxes[d, n_match:], dn_target, gt_labels,
-                                            gt_boxes, self.weights)
-                    term = self.dn_weight * (cls + box)
-                    total = total + term
-                    dn_sum += float(term.detach())
-                out = DecoderLayers(*(x[:, :n_match] for x in out))
-            logits_np = out.logits.detach().float().cpu().numpy()  # [D, N, K]
-            boxes_np = out.boxes.detach().float().cpu().numpy()  # [D, N, 10]
-            for d in range(len(logits_np)):
-                # DETR: every layer is matched on its own outputs; tracks keep their instance in all of them.
-                target = assign_targets(self.matcher, logits_np[d], boxes_np[d], self.num_queries, tracks.instances,
-                                        frame.targets)
-                cls, box = layer_losses(out.logits[d], out.boxes[d], torch.from_numpy(target).to(device),
-                                        gt_labels, gt_boxes, self.weights)
-                total = total + cls + box
-                cls_sum += float(cls.detach())
-                box_sum += float(box.detach())
-            objects += len(frame.targets)
-            if k + 1 < len(clip):
-                tracks = self.select(out, target, boxes_np[-1], frame, rng, tracks.instances)
-        n = len(clip)
-        loss = total / n
-        return loss, {"loss": float(loss.detach()), "cls": cls_sum / n, "box": box_sum / n, "aux": aux_sum / n,
-                      "dn": dn_sum / n, "objects": objects / n}
+                feats = self.batch_features(frames, device)
+            for b, (run, clip) in enumerate(zip(runs, clips)):
+                self.frame_loss(run, clip, k, [f[b] for f in feats], rng, device)
+        n = len(clips[0])
+        losses = [run.total / n for run in runs]
+        loss = losses[0] if len(losses) == 1 else sum(losses) / len(losses)
+        stats = {"loss": float(loss.detach())}
+        for name in ("cls", "box", "aux", "dn", "objects"):
+            stats[name] = sum(getattr(run, name) / n for run in runs) / len(runs)
+        return loss, stats
+
+    def frame_loss(self, run: "_ClipRun", clip: list[ClipFrame], k: int, feats: list[torch.Tensor],
+                   rng: np.random.Generator, device: torch.device) -> None:
+        """Frame k of one clip, on its features: its losses added to run, its tracks carried in run."""
+        frame = clip[k]
+        tracks = run.tracks
+        if k:
+            tracks = self.carry(tracks, clip[k - 1], frame)
+        n_match = self.num_queries + len(tracks.instances)
+        dn = (make_denoising_queries(frame.targets.boxes, self.pc_range, rng, max_queries=self.dn_queries)
+              if self.dn_queries else None)
+        dn_ref = mask = None
+        if dn is not None and dn.groups:
+            dn_ref = torch.from_numpy(dn.ref).to(device)
+            mask = denoising_attention_mask(n_match, len(frame.targets), dn.groups).to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            out = self.model.decode(feats, torch.from_numpy(frame.ego_to_img).to(device),
+                                    tracks.query, torch.from_numpy(tracks.ref).to(device), dn_ref, mask)
+            if self.aux_head is not None:
+                aux = self.aux_weight * self.dense_loss(feats[0], frame)
+                run.total = run.total + aux
+                run.aux += float(aux.detach())
+        gt_labels = torch.from_numpy(frame.targets.labels).to(device)
+        gt_boxes = torch.from_numpy(frame.targets.boxes).to(device)
+        if dn_ref is not None:
+            dn_target = torch.from_numpy(dn.target).to(device)
+            for d in range(out.logits.shape[0]):
+                cls, box = layer_losses(out.logits[d, n_match:], out.boxes[d, n_match:], dn_target, gt_labels,
+                                        gt_boxes, self.weights)
+                term = self.dn_weight * (cls + box)
+                run.total = run.total + term
+                run.dn += float(term.detach())
+            out = DecoderLayers(*(x[:, :n_match] for x in out))
+        logits_np = out.logits.detach().float().cpu().numpy()  # [D, N, K]
+        boxes_np = out.boxes.detach().float().cpu().numpy()  # [D, N, 10]
+        for d in range(len(logits_np)):
+            # DETR: every layer is matched on its own outputs; tracks keep their instance in all of them.
+            target = assign_targets(self.matcher, logits_np[d], boxes_np[d], self.num_queries, tracks.instances,
+                                    frame.targets)
+            cls, box = layer_losses(out.logits[d], out.boxes[d], torch.from_numpy(target).to(device),
+                                    gt_labels, gt_boxes, self.weights)
+            run.total = run.total + cls + box
+            run.cls += float(cls.detach())
+            run.box += float(box.detach())
+        run.objects += len(frame.targets)
+        run.tracks = tracks
+        if k + 1 < len(clip):
+            run.tracks = self.select(out, target, boxes_np[-1], frame, rng, tracks.instances)
+
+    def batch_features(self, frames: list[ClipFrame], device: torch.device) -> list[list[torch.Tensor]]:
+        """Per level, per frame: the backbone + FPN features [V, C, h, w], the frames' cameras as one batch."""
+        if self.feature_cache is not None or len(frames) == 1:
+            return [list(level) for level in zip(*(self.features(f, device) for f in frames))]
+        images = torch.from_numpy(np.concatenate([f.images for f in frames])).to(device)  # [B V, H, W, 3]
+        return [list(level.chunk(len(frames))) for level in self.model.extract_features(images)]
 
     def features(self, frame: ClipFrame, device: torch.device) -> list[torch.Tensor]:
         """The backbone + FPN features of the frame: live, or from the feature cache (frozen backbone)."""
@@ -270,8 +309,8 @@ def _epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
 
 
 def clip_index(step: int, *, rank: int, world: int, num_clips: int, seed: int) -> int:
-    """The clip a process trains on at `step`: a seeded permutation per epoch, the processes interleaved.
-    A pure function of the step, so resuming needs no sampler state."""
+    """The clip a process trains on at sample `step` (step x batch + b with --batch): a seeded permutation per
+    epoch, the processes interleaved. A pure function of the step, so resuming needs no sampler state."""
     epoch, pos = divmod(step * world + rank, num_clips)
     return int(_epoch_order(seed, epoch, num_clips)[pos])
 
@@ -304,10 +343,16 @@ class Distributed:
         return self.rank == 0
 
 
-def setup_distributed() -> Distributed:
+def setup_distributed(device: str | None = None) -> Distributed:
     """torchrun sets WORLD_SIZE, RANK, LOCAL_RANK, MASTER_ADDR/PORT: then join the group (NCCL on GPUs, gloo on
-    CPUs) and take the GPU LOCAL_RANK. Without WORLD_SIZE: one process, the first GPU or the CPU."""
-    cuda = torch.cuda.is_available()
+    CPUs) and take the GPU LOCAL_RANK. Without WORLD_SIZE: one process, the first GPU or the CPU. device "cpu" or
+    "cuda" chooses instead of torch.cuda.is_available(); "cuda" without a GPU is refused."""
+    if device not in (None, "cpu", "cuda"):
+        raise InputError("<command line>", "--device", f"expected cpu or cuda, got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("<command line>", "--device", f"cuda: this torch ({torch.__version__}) sees no GPU; "
+                                                       "use --device cpu")
+    cuda = torch.cuda.is_available() if device is None else device == "cuda"
     if "WORLD_SIZE" not in os.environ:
         return Distributed(0, 1, torch.device("cuda" if cuda else "cpu"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
@@ -396,9 +441,12 @@ def _start(out: Path, config: ModelConfig | None, init: str | None, options: Tra
 
 
 def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: ModelConfig | None = None,
-          init: str | None = None, resume: bool = False, progress: bool = True) -> TrainResult:
+          init: str | None = None, resume: bool = False, progress: bool = True, device: str | None = None,
+          time_budget: float | None = None) -> TrainResult:
     """Train `config` from scratch (or the checkpoint `init`, or continue `out` with resume) for options.steps
-    steps on the clips of every scene under `data`; writes `out` every save_every steps and at the end."""
+    steps on the clips of every scene under `data`; writes `out` every save_every steps and at the end. device:
+    see setup_distributed. time_budget: seconds; the run ends (saved, resumable) after the first step that ends
+    past it."""
     out = Path(out)
     scenes = load_training_scenes(data)  # bad --data fails before any model is built
     unknown = sorted(set(options.freeze) - set(FREEZE_GROUPS))
@@ -411,7 +459,7 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
     cfg = model.config
     dataset = ClipDataset(scenes, cfg, options.clip_len)
     saved_bf16 = state["options"].get("bf16") if state is not None else None
-    dist = setup_distributed()
+    dist = setup_distributed(device)
     try:
         if state is not None and state["world_size"] != dist.world:
             raise InputError(out, "train.world_size",
@@ -459,9 +507,10 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
         set_train_mode(model, options.freeze)
         if progress and dist.main:  # said once everything is set up, so a refusal stays the only line
             click.echo(precision, err=True)
-        losses = _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data,
-                       progress)
-        return TrainResult(options.steps, losses)
+        deadline = None if time_budget is None else time.monotonic() + time_budget
+        step, losses = _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data,
+                             progress, deadline)
+        return TrainResult(step, losses)
     finally:
         if torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
@@ -478,17 +527,19 @@ def _resolve_bf16(options: TrainOptions, saved: bool | None, device: torch.devic
     return options, f"train: bfloat16 autocast {'on' if options.bf16 else 'off'} ({why}){changed}"
 
 
-def _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress):
+def _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress,
+          deadline=None) -> tuple[int, list[float]]:
+    """-> (the steps done in total, this run's losses)."""
     model = clip_loss.model
     losses: list[float] = []
     bar = (progressbar(length=options.steps - start, label="train", item_show_func=lambda s: s)
            if progress and dist.main else contextlib.nullcontext(None))
     with bar as shown:
         for step in range(start, options.steps):
-            clip = dataset[clip_index(step, rank=dist.rank, world=dist.world, num_clips=len(dataset),
-                                      seed=options.seed)]
+            clips = [dataset[clip_index(step * options.batch + b, rank=dist.rank, world=dist.world,
+                                        num_clips=len(dataset), seed=options.seed)] for b in range(options.batch)]
             optimizer.zero_grad(set_to_none=True)
-            loss, stats = runner(clip, rng)
+            loss, stats = runner(clips, rng)
             loss.backward()
             grad_norm = float(nn.utils.clip_grad_norm_(clip_loss.parameters(), options.grad_clip))
             optimizer.step()
@@ -498,12 +549,26 @@ def _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, opti
                 dn = f" dn {stats['dn']:.3f}" if options.dn_queries else ""
                 shown.update(1, f"step {step + 1} loss {stats['loss']:.3f} (cls {stats['cls']:.3f} "
                                 f"box {stats['box']:.3f}{dn}) |g| {grad_norm:.1f}")
-            if (step + 1) % options.save_every == 0 or step + 1 == options.steps:
+            late = deadline is not None and _past(deadline, dist)
+            if (step + 1) % options.save_every == 0 or step + 1 == options.steps or late:
                 _save(out, clip_loss, optimizer, scheduler, rng, dist, options, step + 1, stats, data)
             if options.snapshot_every and (step + 1) % options.snapshot_every == 0 and dist.main:
                 save_checkpoint(out.with_name(f"{out.stem}.step{step + 1}{out.suffix}"), model, model.config,
                                 meta=_meta(options, step + 1, stats, data))
-    return losses
+            if late:
+                if shown is not None:
+                    click.echo(f"\ntrain: the time budget is spent after step {step + 1}; --resume continues",
+                               err=True)
+                return step + 1, losses
+    return options.steps, losses
+
+
+def _past(deadline: float, dist: Distributed) -> bool:
+    """Whether the deadline has passed, as rank 0 sees it, so that every process stops after the same step."""
+    late = torch.tensor([time.monotonic() > deadline], dtype=torch.uint8, device=dist.device)
+    if torch.distributed.is_initialized():
+        torch.distributed.broadcast(late, src=0)
+    return bool(late.item())
 
 
 def _gather(obj) -> list:

@@ -51,6 +51,12 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
               help="With --pretrain-lmm: birth score of the tracker that collects the pairs.")
 @click.option("--keep", default=0.35, show_default=True, type=float,
               help="With --pretrain-lmm: keep score; a pair needs the track at or above it at t and t+1.")
+@click.option("--batch", default=1, show_default=True, type=int,
+              help="Clips a step: their backbone runs as one batch, their losses are averaged.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
+              help="Where to train [default: the GPU if torch sees one, else the CPU].")
+@click.option("--time-budget", default=None, type=float,
+              help="Seconds: end (saved, resumable) after the first step that ends past it.")
 @click.option("--pretrain-lmm", is_flag=True,
               help="Instead of training: fit only the LMM of --init to its tracker's next-frame queries (paper IV-A).")
 @user_errors
@@ -58,7 +64,8 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
           lr: float | None, clip_len: int, seed: int, threads: int | None, bf16: bool | None,
           freeze: tuple[str, ...],
           save_every: int, aux_weight: float, snapshot_every: int, dn_queries: int, track_drop: float,
-          feature_cache: str | None, birth: float, keep: float, pretrain_lmm: bool):
+          feature_cache: str | None, birth: float, keep: float, batch: int, device: str | None,
+          time_budget: float | None, pretrain_lmm: bool):
     """Train a STAR-Track checkpoint (MUTR3D clip training), or pretrain its latent motion model."""
     lr = lr if lr is not None else (1e-3 if pretrain_lmm else 2e-4)
     checks = [("--steps", steps >= 1, f"must be >= 1, got {steps}"),
@@ -71,6 +78,8 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
               ("--snapshot-every", snapshot_every >= 0, f"must be >= 0, got {snapshot_every}"),
               ("--dn-queries", dn_queries >= 0, f"must be >= 0, got {dn_queries}"),
               ("--track-drop", 0 <= track_drop < 1, f"must be in [0, 1), got {track_drop}"),
+              ("--batch", batch >= 1, f"must be >= 1, got {batch}"),
+              ("--time-budget", time_budget is None or time_budget > 0, f"must be > 0, got {time_budget}"),
               ("--init", not (resume and init_ckpt), "cannot be combined with --resume"),
               ("--pretrain-lmm", not pretrain_lmm or (init_ckpt and not resume),
                "needs --init (a trained checkpoint) and no --resume")]
@@ -103,8 +112,9 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
         cfg = preset("tiny")
     options = TrainOptions(steps=steps, lr=lr, clip_len=clip_len, seed=seed, bf16=bf16, save_every=save_every,
                            freeze=tuple(freeze), aux_weight=aux_weight, snapshot_every=snapshot_every,
-                           dn_queries=dn_queries, p_drop=track_drop, feature_cache=feature_cache)
-    result = run_train(data=data, out=out, options=options, config=cfg, init=init_ckpt, resume=resume)
+                           dn_queries=dn_queries, p_drop=track_drop, feature_cache=feature_cache, batch=batch)
+    result = run_train(data=data, out=out, options=options, config=cfg, init=init_ckpt, resume=resume,
+                       device=device, time_budget=time_budget)
     if result.losses:
         click.echo(f"wrote {out}: step {result.step}, last loss {result.losses[-1]:.4f}")
     else:

@@ -92,7 +92,7 @@ def test_the_clip_loss_adds_the_denoising_term_and_leaves_the_matching_loss_as_i
     def loss(dn_queries):
         with torch.no_grad():
             return ClipLoss(model, matcher=HungarianMatcher(), weights=LossWeights(), p_drop=0.0, p_fp=0.0,
-                            bf16=False, dn_queries=dn_queries).forward(clip, np.random.default_rng(0))
+                            bf16=False, dn_queries=dn_queries).forward([clip], np.random.default_rng(0))
 
     plain, plain_stats = loss(0)
     with_dn, dn_stats = loss(6)

@@ -45,18 +45,18 @@ def test_a_step_from_the_cache_gives_the_loss_of_a_live_step_on_bfloat16_rounded
     dataset = ClipDataset([read_scene(next(data.iterdir()))], CFG, 3)
     cache = FeatureCache(tmp_path / "cache", model, dataset.frame_keys, autocast=False)
     with torch.no_grad():
-        filled, _ = clip_loss(model, False, cache).forward(dataset[0], np.random.default_rng(0))
+        filled, _ = clip_loss(model, False, cache).forward([dataset[0]], np.random.default_rng(0))
         assert (cache.misses, cache.hits) == (3, 0)
         dataset.skip_images = cache.has
         clip = dataset[0]
         assert all(f.images is None for f in clip)  # cached frames are not decoded again
-        read, _ = clip_loss(model, False, cache).forward(clip, np.random.default_rng(0))
+        read, _ = clip_loss(model, False, cache).forward([clip], np.random.default_rng(0))
         assert (cache.misses, cache.hits) == (3, 3)
         dataset.skip_images = None
-        plain, _ = clip_loss(model, False).forward(dataset[0], np.random.default_rng(0))
+        plain, _ = clip_loss(model, False).forward([dataset[0]], np.random.default_rng(0))
         real = model.extract_features
         monkeypatch.setattr(model, "extract_features", lambda x: [f.bfloat16().float() for f in real(x)])
-        rounded, _ = clip_loss(model, False).forward(dataset[0], np.random.default_rng(0))
+        rounded, _ = clip_loss(model, False).forward([dataset[0]], np.random.default_rng(0))
     assert float(filled) == float(read)
     assert float(read) == pytest.approx(float(rounded), rel=1e-5)
     assert abs(float(plain) - float(rounded)) > 0  # the rounding is real: float32 features give another loss

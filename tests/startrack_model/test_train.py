@@ -155,7 +155,7 @@ def test_an_object_hidden_in_the_middle_frame_is_matched_to_the_same_track_query
     calls = recorded(monkeypatch, "assign_targets")
     torch.manual_seed(0)
     clip = hand_clip(data, [[("x", 10.0, 2.0)], [], [("x", 11.0, 2.0), ("y", -8.0, 3.0)]])
-    clip_loss(build_model(SIX_CAMS)).forward(clip, np.random.default_rng(0))
+    clip_loss(build_model(SIX_CAMS)).forward([clip], np.random.default_rng(0))
     q, d = SIX_CAMS.num_queries, SIX_CAMS.num_layers
     assert len(calls) == 3 * d
     (_, _, _, _, tracks1, _), target1 = calls[d - 1][0], calls[d - 1][1]  # frame 1, last layer
@@ -174,7 +174,7 @@ def test_the_frame_3_loss_reaches_the_frame_2_decoder_output_query(data, monkeyp
     monkeypatch.setattr(model, "decode", lambda *args: outs.append(real_decode(*args)) or outs[-1])
     losses = recorded(monkeypatch, "layer_losses")
     clip = hand_clip(data, [[("x", 10.0, 2.0)], [("x", 10.5, 2.0)], [("x", 11.0, 2.0)]])
-    clip_loss(model).forward(clip, np.random.default_rng(0))
+    clip_loss(model).forward([clip], np.random.default_rng(0))
     d, q = SIX_CAMS.num_layers, SIX_CAMS.num_queries
     frame3_loss = sum(cls + box for _, (cls, box) in losses[2 * d:])
     (grad,) = torch.autograd.grad(frame3_loss, outs[1].query, allow_unused=True)  # frame 2's [D, N, C]
@@ -412,3 +412,56 @@ def test_a_published_architecture_trains_at_a_small_size_with_its_stem_stage_1_a
     assert fixed and not changed & set(fixed)
     assert "backbone.stages.2.0.conv2.conv_offset.weight" in changed  # the deformable offsets learn
     assert any(k.startswith("decoder.heads.") for k in changed)
+
+
+def test_a_batch_of_two_clips_is_the_mean_of_the_two_alone(tmp_path):
+    """Frame k of both clips goes through the backbone as one batch; loss and gradients are the clips' means."""
+    root = tmp_path / "two"
+    for i in range(2):
+        write_scene(root, 3, i, 2, 112, 64)
+    dataset = ClipDataset([read_scene(d) for d in sorted(root.iterdir())], SIX_CAMS, 2)
+    torch.manual_seed(0)
+    model = build_model(SIX_CAMS).eval()  # no dropout and fixed BatchNorm statistics: the clips are independent
+    params = [p for p in model.parameters() if p.requires_grad]
+
+    def loss_and_grads(clips):
+        model.zero_grad(set_to_none=True)
+        loss, stats = clip_loss(model).forward(clips, np.random.default_rng(0))
+        loss.backward()
+        return float(loss.detach()), stats, [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in params]
+
+    a, stats_a, grads_a = loss_and_grads([dataset[0]])
+    b, stats_b, grads_b = loss_and_grads([dataset[1]])
+    both, stats, grads = loss_and_grads([dataset[0], dataset[1]])
+    assert a != b and both == pytest.approx((a + b) / 2, rel=1e-5)
+    assert stats["objects"] == (stats_a["objects"] + stats_b["objects"]) / 2
+    for g, ga, gb in zip(grads, grads_a, grads_b):
+        torch.testing.assert_close(g, (ga + gb) / 2, rtol=1e-4, atol=1e-6)
+
+
+def test_batch_b_trains_on_samples_step_times_b_to_step_times_b_plus_b(data, tmp_path, monkeypatch):
+    seen = []
+    real = train_module.clip_index
+    monkeypatch.setattr(train_module, "clip_index", lambda step, **kw: seen.append(step) or real(step, **kw))
+    result = train(data=data, out=tmp_path / "b3.pt", config=SIX_CAMS, progress=False,
+                   options=TrainOptions(steps=2, seed=0, bf16=False, batch=3))
+    assert result.step == 2 and seen == [0, 1, 2, 3, 4, 5]
+    assert read_checkpoint(tmp_path / "b3.pt")["train"]["options"]["batch"] == 3
+
+
+def test_a_time_budget_ends_after_the_step_that_passes_it_saved_and_resumable(data, tmp_path):
+    out = tmp_path / "budget.pt"
+    options = TrainOptions(steps=5, seed=0, bf16=False, save_every=100)
+    first = train(data=data, out=out, config=SIX_CAMS, options=options, progress=False, time_budget=1e-9)
+    assert first.step == 1 and len(first.losses) == 1 and read_checkpoint(out)["train"]["step"] == 1
+    rest = train(data=data, out=out, options=options, resume=True, progress=False)
+    assert rest.step == 5 and len(rest.losses) == 4
+
+
+def test_device_cuda_without_a_gpu_is_one_line(data, tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    r = CliRunner().invoke(main, ["train", "--data", str(data), "--out", str(tmp_path / "x.pt"), "--steps", "1",
+                                  "--device", "cuda"])
+    assert r.exit_code == 2 and r.stderr.count("\n") == 1, r.output
+    assert "--device: cuda: this torch" in r.stderr and "sees no GPU" in r.stderr
+    assert not (tmp_path / "x.pt").exists()
