@@ -1,5 +1,5 @@
-"""Runtime speed (not a test): per-frame Tracker.step, eager torch vs onnxruntime, and with --report the whole
-table of issue 9 in one run.
+"""Runtime speed (not a test): per-frame Tracker.step, eager torch vs onnxruntime (or OpenVINO: --provider
+openvino), and with --report the whole table of issue 9 in one run.
 
 Default mode: for each preset a seeded untrained model (final class bias raised so tracks exist and the LMM and
 track embedding run), exported to a temp dir, one synthetic scene at the model's input size; each backend's
@@ -17,10 +17,15 @@ with prefetch on, off, and on with a serial decode; JSON writing timed too): fra
 of 25, host share (wall per frame less the graphs' own time, over the wall) and process CPU time per frame.
 It refuses to start (exit 3) when the 1-minute load average is above 0.5, unless --allow-busy.
 
+--provider openvino measures OpenVINO's graphs (at --precision-hint, default auto: the backbone in bf16 where the
+CPU has it natively) in place of onnxruntime's, records each graph's precision, and adds onnxruntime's
+Tracker.step at the same threads for the ratio; IO binding and int8 are onnxruntime's and are skipped.
+
     python benchmarks/bench_runtime.py [--presets tiny detr3d_r101] [--published-size 450x800] [--frames 10]
-                                       [--threads N]
+                                       [--threads N] [--provider cpu|openvino] [--precision-hint auto|f32|bf16]
     python benchmarks/bench_runtime.py --report [--presets tiny detr3d_r101] [--frames 20] [--published-frames 4]
                                        [--threads 2] [--int8 DIR] [--json OUT] [--allow-busy]
+                                       [--provider cpu|openvino] [--precision-hint auto|f32|bf16]
 """
 
 from __future__ import annotations
@@ -121,6 +126,13 @@ class TimedTracker(Tracker):
         out = super().emit(ego_to_world, sample_token)
         self.emit_s.append(time.perf_counter() - start)
         return out
+
+
+def runtime_graphs(artifacts, threads: int | None, provider: str = "cpu", precision_hint: str | None = None):
+    """The verified graphs of artifacts on onnxruntime's CPU provider or OpenVINO (hint: OpenVINO's alone)."""
+    from runtime.artifacts.providers import open_graphs
+
+    return open_graphs(artifacts, provider, threads, precision_hint if provider == "openvino" else None)
 
 
 def median_ms(seconds) -> float:
@@ -298,9 +310,22 @@ def export(model, cfg, out: Path) -> float:
     return time.perf_counter() - start
 
 
+def time_int8(int8_dir: str | None, name: str, model: str, threads: int, frames, thresholds) -> dict | str:
+    """Tracker.step of the shipped tiny model's int8 export, or why it was not measured."""
+    from runtime.artifacts.ort_graphs import OrtGraphs
+
+    if int8_dir is None:
+        return "skipped: no --int8 DIR (`startrack export --precision int8 --calibrate SCENES` writes one)"
+    if name != "tiny" or model != "shipped":
+        return "skipped: --int8 is the shipped tiny model's int8 export"
+    return time_steps(OrtGraphs(int8_dir, threads=threads), frames, thresholds)
+
+
 def report_preset(name: str, size, n_frames: int, threads: int, int8_dir: str | None, work: Path,
-                  peaks: tuple[float, float] = (0.0, 0.0)) -> dict:
-    """Every figure of the table for one preset; peaks: (onnxruntime, torch) MatMul FLOP/s measured before."""
+                  peaks: tuple[float, float] = (0.0, 0.0), provider: str = "cpu",
+                  precision_hint: str | None = None) -> dict:
+    """Every figure of the table for one preset; peaks: (onnxruntime, torch) MatMul FLOP/s measured before;
+    provider: the graphs measured (cpu: onnxruntime, openvino: OpenVINO at precision_hint)."""
     import onnx
     import torch
 
@@ -310,7 +335,7 @@ def report_preset(name: str, size, n_frames: int, threads: int, int8_dir: str | 
     from startrack_model.eager_graphs import EagerGraphs
 
     shipped = ROOT / "artifacts" / "tiny"
-    r = {"preset": name, "threads": threads, "frames": n_frames}
+    r = {"preset": name, "threads": threads, "frames": n_frames, "provider": provider}
     if name == "tiny" and (ROOT / "artifacts" / "tiny.pt").is_file() and (shipped / "manifest.json").is_file():
         from startrack_model.checkpoint import load_checkpoint
 
@@ -328,18 +353,18 @@ def report_preset(name: str, size, n_frames: int, threads: int, int8_dir: str | 
     frames = [(f, *preprocess_frame(scene, f, config), model_to_world(scene, f, config)) for f in scene.frames]
 
     torch.set_num_threads(threads)
-    ort = {t: OrtGraphs(artifacts, threads=t) for t in sorted({1, threads})}
+    ort = {t: runtime_graphs(artifacts, t, provider, precision_hint) for t in sorted({1, threads})}
+    r["precision"] = ort[threads].precision
     thresholds = ort[threads].thresholds if r["model"] == "shipped" else TrackerThresholds()
     r["step"] = {t: time_steps(g, frames, thresholds) for t, g in ort.items()}
     r["eager"] = time_steps(EagerGraphs(model), frames, thresholds)
     r["decoder_at_t"] = time_decoder(ort[threads], frames[0][1], frames[0][2], max(3, n_frames // 2))
-    r["io_binding"] = time_io_binding(ort[threads], frames[0][1], frames[0][2], max(3, n_frames // 2))
-    if int8_dir is None:
-        r["int8"] = "skipped: no --int8 DIR (`startrack export --precision int8 --calibrate SCENES` writes one)"
-    elif name != "tiny" or r["model"] != "shipped":
-        r["int8"] = "skipped: --int8 is the shipped tiny model's int8 export"
+    if provider != "cpu":  # IO binding and int8 are onnxruntime's: its Tracker.step instead, for the ratio
+        r["io_binding"] = r["int8"] = f"skipped: onnxruntime's, not measured with --provider {provider}"
+        r["onnxruntime_step"] = time_steps(OrtGraphs(artifacts, threads=threads), frames, thresholds)
     else:
-        r["int8"] = time_steps(OrtGraphs(int8_dir, threads=threads), frames, thresholds)
+        r["io_binding"] = time_io_binding(ort[threads], frames[0][1], frames[0][2], max(3, n_frames // 2))
+        r["int8"] = time_int8(int8_dir, name, r["model"], threads, frames, thresholds)
     flops = graph_flops(onnx.load(str(artifacts / "backbone.onnx")))
     # the machine's fp32 matmul peak: the faster of onnxruntime's MLAS and torch's MKL / oneDNN kernels
     peak_ort = max(matmul_peak(threads), peaks[0])
@@ -392,8 +417,11 @@ def report_rows(r: dict) -> list[tuple[str, str]]:
     rows.append(("decode+resize full / JPEG 1/2 (not used)",
                  red if isinstance(red, str) else f"{_ms(red['full_ms'])} / {_ms(red['reduced2_ms'])} "
                  f"({red['ratio']:.2f}x, mean |pixel diff| {red['mean_abs_pixel_diff']:.2f})"))
-    rows.append((f"Tracker.step, onnxruntime {th} threads", f"{_ms(step['step_ms'])} (T {step['tracks'][0]}-"
-                                                            f"{step['tracks'][1]})"))
+    backend = {"cpu": "onnxruntime"}.get(r.get("provider", "cpu"), r.get("provider"))
+    if "precision" in r and backend != "onnxruntime":
+        rows.append((f"{backend} precision", ", ".join(f"{g} {p}" for g, p in r["precision"].items())))
+    rows.append((f"Tracker.step, {backend} {th} threads", f"{_ms(step['step_ms'])} (T {step['tracks'][0]}-"
+                                                          f"{step['tracks'][1]})"))
     for g in GRAPHS:
         rows.append((f"  {g}" + (" (x2)" if g == "lmm" else ""), _share(step[f"{g}_ms"], step["step_ms"])))
     rows.append(("  host in step (lifecycle, emit)", _share(step["step_ms"] - step["graphs_ms"], step["step_ms"])))
@@ -402,9 +430,14 @@ def report_rows(r: dict) -> list[tuple[str, str]]:
     rows.append(("decoder at T = " + " / ".join(str(t) for t in TRACK_COUNTS),
                  " / ".join(f"{dec[t] if t in dec else dec[str(t)]:.1f}" for t in TRACK_COUNTS) + " ms"))
     eager = r["eager"]
-    rows.append(("Tracker.step eager / onnxruntime",
+    rows.append((f"Tracker.step eager / {backend}",
                  f"{_ms(eager['step_ms'])} / {_ms(step['step_ms'])} "
-                 f"(onnxruntime at {step['step_ms'] / eager['step_ms']:.2f} of eager)"))
+                 f"({backend} at {step['step_ms'] / eager['step_ms']:.2f} of eager)"))
+    ort = r.get("onnxruntime_step")
+    if ort is not None:
+        rows.append((f"Tracker.step onnxruntime / {backend}",
+                     f"{_ms(ort['step_ms'])} / {_ms(step['step_ms'])} ({ort['step_ms'] / step['step_ms']:.2f}x; "
+                     f"backbone {ort['backbone_ms']:.1f} / {step['backbone_ms']:.1f} ms)"))
     int8 = r["int8"]
     rows.append(("Tracker.step fp32 / int8", int8 if isinstance(int8, str) else
                  f"{_ms(step['step_ms'])} / {_ms(int8['step_ms'])} ({step['step_ms'] / int8['step_ms']:.2f}x; "
@@ -413,13 +446,16 @@ def report_rows(r: dict) -> list[tuple[str, str]]:
         rows.append((f"Tracker.step 1 / {th} threads", f"{_ms(one['step_ms'])} / {_ms(step['step_ms'])} "
                                                        f"({one['step_ms'] / step['step_ms']:.2f}x)"))
     io = r["io_binding"]
-    rows.append(("backbone+decoder IO binding / numpy", f"{_ms(io['iobinding_ms'])} / {_ms(io['numpy_ms'])} "
-                                                         f"({io['ratio']:.3f}; same outputs: {io['same_outputs']})"))
+    rows.append(("backbone+decoder IO binding / numpy", io if isinstance(io, str) else
+                 f"{_ms(io['iobinding_ms'])} / {_ms(io['numpy_ms'])} ({io['ratio']:.3f}; same outputs: "
+                 f"{io['same_outputs']})"))
     gf = r["gflops"]
     rows.append(("backbone GFLOP/s (achieved / fp32 MatMul peak)",
                  f"{gf['achieved_gflops']:.1f} / {gf['peak_gflops']:.1f} = {gf['of_peak']:.2f} of peak "
                  f"({gf['backbone_gflop_per_frame']:.1f} GFLOP a frame; MatMul peak of torch "
-                 f"{gf['peak_torch_gflops']:.0f}, of onnxruntime {gf['peak_onnxruntime_gflops']:.0f})"))
+                 f"{gf['peak_torch_gflops']:.0f}, of onnxruntime {gf['peak_onnxruntime_gflops']:.0f})"
+                 + ("; the backbone in bf16, the peak fp32's" if r.get("precision", {}).get("backbone") == "bf16"
+                    else "")))
     for key, e in r["end_to_end"].items():
         label = {"prefetch_on": f"prefetch on, {th} threads", "prefetch_off": f"prefetch off, {th} threads",
                  "prefetch_on_serial_decode": f"prefetch on, {th} threads, serial decode",
@@ -465,10 +501,10 @@ def time_backend(graphs, frames) -> tuple[list[float], list[int]]:
     return seconds[1:], tracks[1:]
 
 
-def bench(name: str, size: tuple[int, int] | None, n_frames: int, threads: int | None, work: Path) -> dict:
+def bench(name: str, size: tuple[int, int] | None, n_frames: int, threads: int | None, work: Path,
+          provider: str = "cpu", precision_hint: str | None = None) -> dict:
     import torch
 
-    from runtime.artifacts.ort_graphs import OrtGraphs
     from startrack_model.eager_graphs import EagerGraphs
 
     model, cfg = untrained(name, size)
@@ -483,7 +519,7 @@ def bench(name: str, size: tuple[int, int] | None, n_frames: int, threads: int |
     if threads is not None:
         torch.set_num_threads(threads)
     eager_s, eager_t = time_backend(EagerGraphs(model), frames)
-    onnx_s, onnx_t = time_backend(OrtGraphs(artifacts, threads=threads), frames)
+    onnx_s, onnx_t = time_backend(runtime_graphs(artifacts, threads, provider, precision_hint), frames)
     return {"preset": name, "input": f"{cfg.image_height}x{cfg.image_width}", "export_s": export_s,
             "eager_median_s": statistics.median(eager_s), "onnx_median_s": statistics.median(onnx_s),
             "ratio": statistics.median(eager_s) / statistics.median(onnx_s),
@@ -499,7 +535,11 @@ def main() -> None:
                                                              "at least 3)")
     p.add_argument("--published-frames", type=int, default=4, help=f"--report: timed frames of {PUBLISHED} (>= 3)")
     p.add_argument("--threads", type=int, default=None,
-                   help="torch and onnxruntime intra-op threads (--report: default the cores)")
+                   help="torch and onnxruntime (or OpenVINO) threads (--report: default the cores)")
+    p.add_argument("--provider", choices=["cpu", "openvino"], default="cpu",
+                   help="the graphs measured: onnxruntime's CPU provider, or OpenVINO")
+    p.add_argument("--precision-hint", choices=["auto", "f32", "bf16"], default=None,
+                   help="--provider openvino: each graph's precision (runtime.artifacts.ov_graphs; default auto)")
     p.add_argument("--int8", default=None, help="--report: the shipped tiny model's int8 artifacts directory")
     p.add_argument("--json", default=None, help="--report: also write the numbers to this JSON file (atomically)")
     p.add_argument("--allow-busy", action="store_true", help="--report: run even when the machine is busy")
@@ -508,6 +548,8 @@ def main() -> None:
                         ("--threads", args.threads)):
         if value is not None and value < 1:
             p.error(f"{flag} must be at least 1")
+    if args.precision_hint is not None and args.provider != "openvino":
+        p.error("--precision-hint needs --provider openvino")
     warnings.simplefilter("ignore")  # the exporter's deprecation chatter
     published_size = (None if args.published_size == "full"
                       else tuple(int(x) for x in args.published_size.split("x")))
@@ -522,10 +564,18 @@ def main() -> None:
           "median of Tracker.step (backbone + decoder + lmm + track embedding + lifecycle)")
     with tempfile.TemporaryDirectory(prefix="startrack-bench-") as tmp:
         for name in args.presets:
-            r = bench(name, published_size if name == PUBLISHED else None, frames, args.threads, Path(tmp))
-            print(f"{r['preset']:<6} {r['input']:>9}  eager {r['eager_median_s'] * 1e3:8.1f} ms  onnxruntime "
+            r = bench(name, published_size if name == PUBLISHED else None, frames, args.threads, Path(tmp),
+                      args.provider, args.precision_hint)
+            backend = "openvino" if args.provider == "openvino" else "onnxruntime"
+            print(f"{r['preset']:<6} {r['input']:>9}  eager {r['eager_median_s'] * 1e3:8.1f} ms  {backend} "
                   f"{r['onnx_median_s'] * 1e3:8.1f} ms  eager/onnx {r['ratio']:.2f}x  T {r['tracks'][0]}-"
                   f"{r['tracks'][1]} (same in both: {r['same_tracks']})  export {r['export_s']:.0f} s", flush=True)
+
+
+def openvino_version() -> str:
+    import openvino
+
+    return f"openvino {openvino.__version__.split('-')[0]}"
 
 
 def report(args, published_size) -> int:
@@ -540,8 +590,9 @@ def report(args, published_size) -> int:
     threads = args.threads or os.cpu_count() or 1
     header = (f"startrack runtime report: {os.cpu_count()} cores, load average {load:.2f} at the start"
               + (" (BUSY: --allow-busy, figures are shared with other work)" if busy else "")
-              + f"; onnxruntime {onnxruntime.__version__}, torch {torch.__version__}; medians over the frames "
-                "after the first")
+              + f"; onnxruntime {onnxruntime.__version__}, torch {torch.__version__}"
+              + (f", {openvino_version()} (--provider openvino)" if args.provider == "openvino" else "")
+              + "; medians over the frames after the first")
     # the peak is the best of this measurement and each preset's own (one slow repeat must not set it)
     peaks = (matmul_peak(threads, repeats=10), torch_matmul_peak(threads, repeats=10))
     results = []
@@ -549,7 +600,7 @@ def report(args, published_size) -> int:
         for name in args.presets:
             frames = args.published_frames if name == PUBLISHED else (args.frames or 20)
             results.append(report_preset(name, published_size if name == PUBLISHED else None, frames, threads,
-                                         args.int8, Path(tmp), peaks))
+                                         args.int8, Path(tmp), peaks, args.provider, args.precision_hint))
             print(format_report(results[-1:], header if len(results) == 1 else ""), flush=True)
     if args.json:
         from runtime.core.atomic_io import write_json_atomic

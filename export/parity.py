@@ -1,11 +1,12 @@
-"""A reference backend vs onnxruntime over a scene, two ways:
+"""A reference backend vs the ONNX graphs (on onnxruntime or OpenVINO) over a scene, two ways:
 stepwise: the reference tracker drives, and every graph call's exact inputs also go to the ONNX graph;
 independent: both tracker loops run on their own, and the first frame where they part ways is explained.
 
 The reference of an fp32 artifact is the eager torch model; of an int8 artifact, the fp32 ONNX graphs of the
-same checkpoint (Variant). Difference measures, per output tensor: max_abs = max |onnx - reference|; max_rel =
-max_abs / max |reference| (relative to the largest reference magnitude, so elements near zero do not blow it
-up). An output passes when max_abs <= atol + rtol * max |reference|. ("eager" below names the reference.)
+same checkpoint; of OpenVINO's graphs, either (Variant). Difference measures, per output tensor: max_abs =
+max |onnx - reference|; max_rel = max_abs / max |reference| (relative to the largest reference magnitude, so
+elements near zero do not blow it up). An output passes when max_abs <= atol + rtol * max |reference|.
+("eager" below names the reference.)
 """
 
 from __future__ import annotations
@@ -71,22 +72,46 @@ INT8_TOLERANCES = {
 }
 
 
+# The bf16 variant (OpenVINO, bf16 backbone, f32 rest) against the fp32 onnxruntime graphs of the same checkpoint,
+# the decoder fed the bf16 backbone's own features as for int8. Each bound is twice the largest difference
+# measured, rounded up to two digits: the shipped tiny model (artifacts/tiny) on the 320 frames of the held-out
+# split (`synth --seed 2000 --scenes 8 --frames 40`), OpenVINO 2026.5.0 on an AMD EPYC with AVX512-BF16 (no AMX),
+# onnxruntime 1.32:
+#   feat* max_rel 0.0197 | query max_abs 1.90 | ref 0.0577 | logits 1.40 | boxes 5.91 (metres: a box centre)
+# The features move by 1.3-2.0 % of their largest value, a tenth of int8's, but the decoder rows move by half as
+# much as int8's: a few rows of each frame answer strongly to any change of the features (1 % Gaussian noise moves
+# the onnxruntime decoder's logits by up to 0.24 and its boxes by up to 0.86 m).
+# lmm and track_embedding are f32 in both and get the same inputs (measured: 1.4e-6 and 0): the fp32 tolerances.
+BF16_TOLERANCES = {
+    ("backbone", "feat*"): Tolerance(atol=0.0, rtol=0.040),
+    ("decoder", "query"): Tolerance(atol=3.9, rtol=0.0),
+    ("decoder", "ref"): Tolerance(atol=0.12, rtol=0.0),
+    ("decoder", "logits"): Tolerance(atol=2.9, rtol=0.0),
+    ("decoder", "boxes"): Tolerance(atol=12.0, rtol=0.0),
+    ("lmm", "moved_query"): DEFAULT_TOLERANCES[("lmm", "moved_query")],
+    ("track_embedding", "embedded_query"): DEFAULT_TOLERANCES[("track_embedding", "embedded_query")],
+}
+
+
 @dataclass(frozen=True)
 class Variant:
     """What an artifact is compared with, and at which tolerances."""
 
-    name: str  # "fp32" | "int8": runtime.artifacts.manifest.Manifest.variant
+    name: str  # "fp32" | "int8" | "bf16": the graphs' `variant` (runtime.artifacts.checked_graphs.CheckedGraphs)
     reference: str  # what the "eager" side of the report is
     graph_tolerances: dict  # (graph, output) -> Tolerance
     chain: bool  # the ONNX decoder takes the ONNX backbone's features of the same frame, not the reference's
     # Whether the emitted tracks (stepwise) and the independent loops are part of the verdict. int8 moves scores
     # by up to 0.12 (measured above), so it takes some birth/keep decisions and classes differently on most
-    # scenes: its tracks are reported against TRACK_TOLERANCES but judged by AMOTA, not by parity.
+    # scenes: its tracks are reported against TRACK_TOLERANCES but judged by AMOTA, not by parity. So are bf16's:
+    # it moves scores by up to 0.084 and flips a birth/keep decision on 17 of the 320 held-out frames, and only 38
+    # of them emit the same boxes within 1 cm.
     judge_tracks: bool
 
 
 VARIANTS = {"fp32": Variant("fp32", "eager torch", DEFAULT_TOLERANCES, chain=False, judge_tracks=True),
-            "int8": Variant("int8", "fp32 onnx", INT8_TOLERANCES, chain=True, judge_tracks=False)}
+            "int8": Variant("int8", "fp32 onnx", INT8_TOLERANCES, chain=True, judge_tracks=False),
+            "bf16": Variant("bf16", "eager torch", BF16_TOLERANCES, chain=True, judge_tracks=False)}
 
 
 def tolerance_for(graph: str, output: str, atol: float | None = None, rtol: float | None = None,

@@ -1,5 +1,5 @@
 """Reading an artifacts manifest and verifying every claim it makes (graph files, hashes, config,
-thresholds, precision, calibration, and each onnxruntime session's names, dtypes and shapes).
+thresholds, precision, calibration, and each session's names, dtypes and shapes: onnxruntime's by default).
 
 Everything here is numpy + onnxruntime + json so a deployment can verify artifacts without torch or onnx."""
 
@@ -9,6 +9,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from runtime.artifacts.contract import (
     MAX_FPN_LEVELS,
@@ -37,7 +38,7 @@ from runtime.artifacts.formats import (
     WITH_PRECISION,
 )
 from runtime.artifacts.graph_file import read_graph_file
-from runtime.artifacts.sessions import check_session, open_session, provider_list
+from runtime.artifacts.sessions import ort_opener
 from runtime.core.errors import InputError
 from runtime.core.fields import Fields, printable
 from runtime.core.strict_json import load_json
@@ -50,7 +51,8 @@ MAX_FP32_OPS = 64  # far beyond the op types of any graph
 
 @dataclass(frozen=True)
 class Manifest:
-    """A verified manifest; `sessions` holds the onnxruntime session of each graph, created once here."""
+    """A verified manifest; `sessions` holds the session of each graph (an onnxruntime InferenceSession, or what
+    read_manifest's open_graph made), created once here."""
 
     root: Path
     format: str  # one of MANIFEST_FORMATS
@@ -62,8 +64,8 @@ class Manifest:
     ir_version: int
     versions: dict  # torch, onnx, onnxruntime (the one used for the export check)
     checkpoint_sha256: str
-    provider: str
-    sessions: dict = field(default_factory=dict, repr=False)  # name -> ort.InferenceSession
+    provider: str  # "cpu" | "cuda" (onnxruntime) | "openvino"
+    sessions: dict = field(default_factory=dict, repr=False)  # name -> the session open_graph made
     # what the int8 graphs were calibrated on: {scenes, frames, method, sha256}; None when every graph is fp32
     calibration: dict | None = None
 
@@ -83,12 +85,17 @@ class Manifest:
         return "int8" if "int8" in self.precision.values() else "fp32"
 
 
-def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int | None = None) -> Manifest:
+def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int | None = None,
+                  open_graph: Callable[[Path, GraphSpec, bytes], object] | None = None) -> Manifest:
     """Read DIR/manifest.json and verify it: everything that needs no graph file first (format, fields, config,
     thresholds, shapes against the config), then each graph: its file (a regular file, not a link), its hash,
-    no external data, and the onnxruntime session made from exactly the bytes that were hashed."""
+    no external data, and the session made from exactly the bytes that were hashed.
+
+    open_graph(path, spec, verified bytes) -> that session, checked against spec (names, dtypes, shapes),
+    raising InputError; by default an onnxruntime session on `provider` with `threads` (sessions.ort_opener).
+    With open_graph given, `provider` only names the backend in the Manifest and `threads` is unused."""
     root = Path(artifacts_dir)
-    providers = provider_list(provider)
+    open_graph = ort_opener(provider, threads) if open_graph is None else open_graph
     if not root.is_dir():
         raise InputError(root, "directory", "not an artifacts directory")
     path = root / MANIFEST_FILE
@@ -126,8 +133,7 @@ def read_manifest(artifacts_dir: str | Path, provider: str = "cpu", threads: int
     sessions = {}
     for g in GRAPH_NAMES:
         file = root / graphs[g].file
-        sessions[g] = open_session(file, read_graph_file(file, graphs[g]), providers, threads)
-        check_session(file, graphs[g], sessions[g], providers[0])
+        sessions[g] = open_graph(file, graphs[g], read_graph_file(file, graphs[g]))
     return Manifest(root, fmt, graphs, cfg.to_dict(), cfg, thresholds, opset, ir_version, dict(versions),
                     checkpoint_sha256, provider, sessions, calibration)
 

@@ -4,12 +4,13 @@ session's names, dtypes and shapes against the manifest."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state
 
-from runtime.artifacts.contract import GraphSpec, shape_text
-from runtime.artifacts.formats import MANIFEST_FILE
+from runtime.artifacts.contract import GraphSpec
+from runtime.artifacts.graph_io import check_io
 from runtime.core.errors import InputError
 
 PROVIDERS = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider"}
@@ -61,21 +62,19 @@ def first_line(e: Exception) -> str:
 def check_session(path: Path, spec: GraphSpec, sess: ort.InferenceSession, provider: str) -> None:
     if provider not in sess.get_providers():
         raise InputError(path, "provider", f"onnxruntime fell back to {sess.get_providers()} instead of {provider}")
-    for kind, declared, actual in (("inputs", spec.inputs, sess.get_inputs()),
-                                   ("outputs", spec.outputs, sess.get_outputs())):
-        names = [a.name for a in actual]
-        if names != [t.name for t in declared]:
-            raise InputError(path, kind, f"the graph's {kind} are {names}, {MANIFEST_FILE} graphs.{spec.name} "
-                                         f"names {[t.name for t in declared]}")
-        for t, a in zip(declared, actual):
-            dtype = _ORT_DTYPES.get(a.type, a.type)
-            if dtype != t.dtype:
-                raise InputError(path, f"{kind}.{t.name}.dtype",
-                                 f"the graph has {dtype}, {MANIFEST_FILE} says {t.dtype}")
-            shape = tuple(d if isinstance(d, int) else (d or "?") for d in a.shape)
-            if len(shape) != len(t.shape) or any(
-                    (isinstance(e, int) and d != e) or (isinstance(e, str) and isinstance(d, int))
-                    for d, e in zip(shape, t.shape)):
-                raise InputError(path, f"{kind}.{t.name}.shape",
-                                 f"the graph has {shape_text(shape)}, {MANIFEST_FILE} graphs.{spec.name} "
-                                 f"says {shape_text(t.shape)}")
+    for kind, actual in (("inputs", sess.get_inputs()), ("outputs", sess.get_outputs())):
+        check_io(path, spec, kind, [(a.name, _ORT_DTYPES.get(a.type, a.type), tuple(a.shape)) for a in actual])
+
+
+def ort_opener(provider: str, threads: int | None) -> Callable[[Path, GraphSpec, bytes], ort.InferenceSession]:
+    """What read_manifest makes of each graph's verified bytes by default: an onnxruntime session on provider
+    ('cpu' | 'cuda', refused at once when this build lacks it) with `threads` intra-op threads, checked against
+    the manifest's names, dtypes and shapes."""
+    providers = provider_list(provider)
+
+    def open_graph(path: Path, spec: GraphSpec, data: bytes) -> ort.InferenceSession:
+        sess = open_session(path, data, providers, threads)
+        check_session(path, spec, sess, providers[0])
+        return sess
+
+    return open_graph

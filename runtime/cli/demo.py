@@ -9,8 +9,9 @@ from pathlib import Path
 
 import click
 
-from runtime.artifacts.ort_graphs import OrtGraphs
-from runtime.cli.options import PATH, user_errors
+from runtime.artifacts.checked_graphs import CheckedGraphs
+from runtime.artifacts.providers import open_graphs
+from runtime.cli.options import PATH, provider_options, user_errors
 from runtime.core.atomic_io import atomic_dir, check_output
 from runtime.core.errors import InputError
 from runtime.core.progress import progressbar
@@ -47,8 +48,9 @@ def is_demo_output(path: Path) -> bool:
 @click.option("--seed", type=click.IntRange(min=0), default=HELD_OUT_SEED, show_default=True,
               help="Synthetic world seed; the default is held out from training.")
 @click.option("--video/--no-video", default=True, show_default=True, help="Also render demo.mp4.")
+@provider_options
 @user_errors
-def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool):
+def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool, provider: str, precision_hint: str | None):
     """Synthesize a held-out scene, track it with the ONNX graphs, score it with the official nuScenes metrics,
     and render the result. Exit 1 when nothing was tracked (2 stays for bad input). The output folder is replaced
     whole: it holds one run's files, never a mix of two."""
@@ -60,7 +62,9 @@ def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool):
         raise InputError(out, "--out", f"holds files that a demo does not write (a demo writes only "
                                        f"{', '.join(DEMO_ENTRIES)}); choose another folder")
     out_dir = check_output(out, "--out", kind="dir", inputs=[("--onnx", onnx_dir)], force=earlier)
-    graphs = OrtGraphs(onnx_dir)
+    graphs = open_graphs(onnx_dir, provider, precision_hint=precision_hint)
+    if provider == "openvino":
+        click.echo(graphs.summary(), err=True)
     with atomic_dir(out_dir, "--out", force=earlier) as tmp:
         boxes, scene_name = _run(graphs, tmp, out_dir, frames, seed, video)
     written = ["tracks.json"] + (["metrics.json"] if boxes else []) + (["video.mp4"] if video else [])
@@ -70,7 +74,7 @@ def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool):
         sys.exit(1)
 
 
-def _run(graphs: OrtGraphs, tmp: Path, out_dir: Path, frames: int, seed: int, video: bool) -> tuple[int, str]:
+def _run(graphs: CheckedGraphs, tmp: Path, out_dir: Path, frames: int, seed: int, video: bool) -> tuple[int, str]:
     """The demo's files, written into tmp (which becomes out_dir) -> (boxes tracked, the scene's name)."""
     with progressbar(length=frames, label="synthesizing a held-out scene") as bar:
         scene_dir = write_scene(tmp / "scenes", seed, 0, frames, 800, 450, on_frame=lambda: bar.update(1))

@@ -1,4 +1,5 @@
-"""`startrack infer`: the tracker loop on the exported ONNX graphs with onnxruntime; torch is never imported.
+"""`startrack infer`: the tracker loop on the exported ONNX graphs with onnxruntime or OpenVINO; torch is never
+imported.
 One scene, or a whole split (--scenes) as independent jobs in a process pool, optionally one shard of it."""
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ from pathlib import Path
 
 import click
 
-from runtime.artifacts.ort_graphs import OrtGraphs
-from runtime.cli.options import PATH, check_score_options, user_errors
+from runtime.artifacts.checked_graphs import CheckedGraphs
+from runtime.artifacts.providers import open_graphs
+from runtime.cli.options import PATH, check_score_options, provider_options, user_errors
 from runtime.core.atomic_io import check_output
 from runtime.core.errors import InputError
 from runtime.core.progress import progressbar
@@ -42,8 +44,9 @@ def shard_of(scenes: list[Path], shard: tuple[int, int]) -> list[Path]:
     return sorted(scenes)[i::n]
 
 
-def _start_worker(onnx_dir: str, provider: str, threads: int | None, thresholds: dict) -> None:
-    _WORKER["graphs"] = OrtGraphs(onnx_dir, provider=provider, threads=threads)
+def _start_worker(onnx_dir: str, provider: str, threads: int | None, precision_hint: str | None,
+                  thresholds: dict) -> None:
+    _WORKER["graphs"] = open_graphs(onnx_dir, provider, threads, precision_hint)
     _WORKER["thresholds"] = TrackerThresholds.from_dict(thresholds)
 
 
@@ -62,10 +65,10 @@ def _track_dir(scene_dir: str) -> tuple[str, dict]:
 @click.option("--shard", default=None,
               help="With --scenes: only shard i of N (i/N, 0 <= i < N) of the scenes sorted by path; "
                    "`startrack merge` joins the shards' outputs into the same bytes as one run.")
-@click.option("--provider", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
-              help="onnxruntime execution provider; cuda needs onnxruntime-gpu.")
+@provider_options
 @click.option("--threads", type=click.IntRange(min=1), default=None,
-              help="onnxruntime intra-op threads per job (default: the cores divided among the jobs).")
+              help="Threads per job of each graph (onnxruntime's intra-op threads, OpenVINO's "
+                   "INFERENCE_NUM_THREADS; default: the cores divided among the jobs).")
 @click.option("--oversubscribe", is_flag=True, help="Allow jobs x threads above the number of cores.")
 @click.option("--birth", type=float, default=None, help="Override the manifest's birth score.")
 @click.option("--keep", type=float, default=None, help="Override the manifest's keep score.")
@@ -76,8 +79,8 @@ def _track_dir(scene_dir: str) -> tuple[str, dict]:
               help="Override the manifest's score decay with range, in metres (0 = off).")
 @user_errors
 def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: str, jobs: int, shard: str | None,
-          provider: str, threads: int | None, oversubscribe: bool, birth: float | None, keep: float | None,
-          max_misses: int | None, nms_radius: float | None, score_range_scale: float | None):
+          provider: str, precision_hint: str | None, threads: int | None, oversubscribe: bool, birth: float | None,
+          keep: float | None, max_misses: int | None, nms_radius: float | None, score_range_scale: float | None):
     """Track one scene (--scene) or many (--scenes) with the ONNX graphs; thresholds come from the manifest
     unless overridden."""
     if (scene_dir is None) == (not scenes):
@@ -94,7 +97,9 @@ def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: st
     elif jobs * threads > cores and not oversubscribe:
         raise InputError("<command line>", "--threads",
                          f"{jobs} jobs x {threads} threads exceed the {cores} cores (pass --oversubscribe to allow)")
-    graphs = OrtGraphs(onnx_dir, provider=provider, threads=threads)  # verifies the artifacts before any work
+    graphs = open_graphs(onnx_dir, provider, threads, precision_hint)  # verifies the artifacts before any work
+    if provider == "openvino":
+        click.echo(graphs.summary(), err=True)  # the precision of each graph, chosen, never OpenVINO's default
     overrides = {k: v for k, v in (("birth", birth), ("keep", keep), ("max_misses", max_misses),
                                    ("nms_radius", nms_radius), ("score_range_scale", score_range_scale))
                  if v is not None}
@@ -108,15 +113,16 @@ def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: st
             raise InputError("<command line>", "--shard", f"shard {shard} holds no scene: there are {len(found)}, "
                              "so use fewer shards than scenes")
         read = [read_scene(d) for d in dirs]  # every scene is valid before the first is tracked
-        results = _track_many(read, graphs, onnx_dir, provider, threads, thresholds, jobs)
+        results = _track_many(read, graphs, onnx_dir, (provider, threads, precision_hint), thresholds, jobs)
     write_submission(out, results)
     click.echo(f"wrote {sum(map(len, results.values()))} boxes over {len(results)} frames to {out}", err=True)
 
 
-def _track_many(scenes: list, graphs: OrtGraphs, onnx_dir: str, provider: str, threads: int | None,
-                thresholds: TrackerThresholds, jobs: int) -> dict:
+def _track_many(scenes: list, graphs: CheckedGraphs, onnx_dir: str, backend: tuple, thresholds: TrackerThresholds,
+                jobs: int) -> dict:
     """Every scene as an independent job, results merged by token (the same bytes whatever the jobs). In a
-    pool each worker reads its scene again: a process gets a path, not the parent's Scene."""
+    pool each worker reads its scene again: a process gets a path, not the parent's Scene; and opens the graphs
+    again with backend = (provider, threads, precision hint)."""
     parts = {}
     with progressbar(length=len(scenes), label="scenes") as bar:
         if jobs == 1 or len(scenes) <= 1:
@@ -124,10 +130,10 @@ def _track_many(scenes: list, graphs: OrtGraphs, onnx_dir: str, provider: str, t
                 parts[str(scene.root)] = track_scene(graphs, scene, thresholds, progress=False)
                 bar.update(1)
         else:
-            # spawn, not fork: the parent already runs onnxruntime's thread pools
+            # spawn, not fork: the parent already runs the backend's thread pools
             with ProcessPoolExecutor(max_workers=min(jobs, len(scenes)), initializer=_start_worker,
                                      mp_context=multiprocessing.get_context("spawn"),
-                                     initargs=(onnx_dir, provider, threads, thresholds.to_dict())) as pool:
+                                     initargs=(onnx_dir, *backend, thresholds.to_dict())) as pool:
                 for d, results in pool.map(_track_dir, [str(scene.root) for scene in scenes]):
                     parts[d] = results
                     bar.update(1)

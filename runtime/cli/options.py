@@ -1,5 +1,6 @@
 """One click command a file; `user_errors` turns bad input into one line on stderr and exit code 2, `PATH` is
-the type of every path option (progress bars: runtime.core.progress)."""
+the type of every path option, `provider_options` the backend options of the commands that run the graphs
+(progress bars: runtime.core.progress)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import sys
 
 import click
 
+from runtime.artifacts.ov_graphs import PRECISION_HINTS
+from runtime.artifacts.providers import PROVIDERS
 from runtime.core.atomic_io import check_path_text
 from runtime.core.errors import InputError
 from runtime.core.fields import printable
@@ -42,6 +45,18 @@ class PathText(click.ParamType):
 
 
 PATH = PathText()
+
+
+def provider_options(fn):
+    """--provider (runtime.artifacts.providers.PROVIDERS, default cpu) and --precision-hint (OpenVINO's; None
+    when not given, which open_graphs reads as auto and refuses with another provider)."""
+    fn = click.option("--precision-hint", type=click.Choice(PRECISION_HINTS), default=None,
+                      help="openvino only, default auto: the backbone in bf16 where the CPU computes bf16 natively "
+                           "(AMX, AVX512-BF16), f32 elsewhere; f32 throughout; or bf16, refused on a CPU without "
+                           "it. The decoder, LMM and track embedding stay f32.")(fn)
+    return click.option("--provider", type=click.Choice(PROVIDERS), default="cpu", show_default=True,
+                        help="cpu or cuda: onnxruntime's execution provider (cuda needs onnxruntime-gpu); openvino: "
+                             'OpenVINO on the CPU (pip install "startrack[openvino]").')(fn)
 
 
 def check_score_options(**options) -> None:

@@ -1,9 +1,11 @@
 """`startrack parity`: eager torch vs the exported ONNX graphs over one scene, or for an int8 artifact the fp32
-ONNX graphs of the same checkpoint vs the int8 ones (torch is imported inside)."""
+ONNX graphs of the same checkpoint vs the int8 ones; the graphs on onnxruntime or OpenVINO (torch is imported
+inside)."""
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import sys
@@ -14,8 +16,10 @@ from pathlib import Path
 import click
 import numpy as np
 
+from runtime.artifacts.checked_graphs import CheckedGraphs
 from runtime.artifacts.ort_graphs import OrtGraphs
-from runtime.cli.options import PATH, user_errors
+from runtime.artifacts.providers import open_graphs
+from runtime.cli.options import PATH, provider_options, user_errors
 from runtime.core.atomic_io import check_output, write_json_atomic
 from runtime.core.errors import InputError
 from runtime.core.progress import progressbar
@@ -60,38 +64,57 @@ difference measured on calibration-disjoint frames of the shipped model):
 Its emitted tracks and loops are reported but not judged: int8 takes some
 threshold decisions differently, which AMOTA scores.
 
+\b
+--provider openvino runs the graphs on OpenVINO, compared with the eager model of
+--ckpt, or with the fp32 onnxruntime graphs of the same checkpoint (--reference).
+At f32 (--precision-hint f32, or a CPU without native bf16) the fp32 tolerances
+apply. With the backbone in bf16 (auto on a CPU with AMX or AVX512-BF16, or
+--precision-hint bf16) its decoder gets the bf16 backbone's own features, and the
+bounds are twice the largest difference over the 8 held-out scenes
+(synth --seed 2000 --scenes 8 --frames 40), against the fp32 onnxruntime graphs:
+  backbone feat*                   (0, 0.040)
+  decoder query                    (3.9, 0)
+  decoder ref                      (0.12, 0)
+  decoder logits                   (2.9, 0)
+  decoder boxes                    (12, 0)
+  lmm, track_embedding             as fp32
+Its emitted tracks and loops are reported but not judged, as for int8. The report
+records each graph's precision as OpenVINO reads it back (compute_precision).
+
 Exit 0 when everything is within tolerance, 1 when not, 2 on bad input."""
 
 
 @click.command("parity", help=_HELP)
 @click.option("--ckpt", default=None, type=PATH,
-              help="Checkpoint (.pt) the artifacts were exported from (required unless an int8 artifact is given "
-                   "with --reference).")
+              help="Checkpoint (.pt) the artifacts were exported from (required unless --reference is given).")
 @click.option("--onnx", "onnx_dir", required=True, type=PATH, help="Artifacts directory written by `startrack export`.")
 @click.option("--reference", "reference_dir", default=None, type=PATH,
-              help="For an int8 artifact: the fp32 artifacts of the same checkpoint to compare with (default: "
-                   "exported from --ckpt into a temporary folder).")
+              help="The fp32 artifacts of the same checkpoint to compare with, on onnxruntime: for an int8 artifact "
+                   "(default: exported from --ckpt into a temporary folder) or with --provider openvino (default: "
+                   "the eager model of --ckpt).")
 @click.option("--scene", "scene_dir", required=True, type=PATH, help="Scene directory (startrack.scene/1).")
 @click.option("--atol", type=float, default=None, help="Absolute tolerance for every graph output.")
 @click.option("--rtol", type=float, default=None, help="Tolerance relative to max|eager| for every graph output.")
 @click.option("--report", default=None, type=PATH,
               help="Write the full report (per graph, frame and output) as JSON here.")
-@click.option("--provider", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
-              help="onnxruntime execution provider.")
+@provider_options
 @user_errors
 def parity(ckpt: str | None, onnx_dir: str, reference_dir: str | None, scene_dir: str, atol: float | None,
-           rtol: float | None, report: str | None, provider: str):
+           rtol: float | None, report: str | None, provider: str, precision_hint: str | None):
     if report is not None:
         given = [("--ckpt", ckpt), ("--onnx", onnx_dir), ("--reference", reference_dir), ("--scene", scene_dir)]
         check_output(report, "--report", inputs=[(k, v) for k, v in given if v is not None])
     for name, value in (("--atol", atol), ("--rtol", rtol)):
         if value is not None and not value >= 0:
             raise InputError("<command line>", name, f"expected a number >= 0, got {value}")
-    onnx = OrtGraphs(onnx_dir, provider=provider)
-    variant = onnx.manifest.variant
-    if reference_dir is not None and variant != "int8":
-        raise InputError("<command line>", "--reference", f"only for an int8 artifact; {onnx_dir} is fp32 and is "
-                                                          "compared with the eager model of --ckpt")
+    onnx = open_graphs(onnx_dir, provider, precision_hint=precision_hint)
+    variant = onnx.variant
+    if reference_dir is not None and variant != "int8" and provider != "openvino":
+        raise InputError("<command line>", "--reference", f"only for an int8 artifact or with --provider openvino; "
+                                                          f"{onnx_dir} is fp32 and is compared with the eager model "
+                                                          "of --ckpt")
+    if provider == "openvino":
+        click.echo(onnx.summary(), err=True)
     if ckpt is None and reference_dir is None:
         raise InputError("<command line>", "--ckpt", "missing: the checkpoint the artifacts were exported from")
     scene = read_scene(scene_dir)
@@ -104,8 +127,10 @@ def parity(ckpt: str | None, onnx_dir: str, reference_dir: str | None, scene_dir
             yield from bar
 
     with contextlib.ExitStack() as stack:
-        if variant == "int8":
-            reference, ckpt_sha = _fp32_reference(onnx, onnx_dir, reference_dir, ckpt, provider, stack)
+        onnx_reference = reference_dir is not None or variant == "int8"
+        if onnx_reference:  # the reference runs on onnxruntime, on the CPU beside OpenVINO
+            reference, ckpt_sha = _fp32_reference(onnx, onnx_dir, reference_dir, ckpt,
+                                                  "cpu" if provider == "openvino" else provider, stack)
         else:
             from startrack_model.checkpoint import load_checkpoint
             from startrack_model.eager_graphs import EagerGraphs
@@ -118,10 +143,13 @@ def parity(ckpt: str | None, onnx_dir: str, reference_dir: str | None, scene_dir
         if reference.config != onnx.config:
             raise InputError(Path(onnx_dir) / "manifest.json", "config",
                              f"differs from the config of {reference_dir or ckpt}")
-        result = parity_report(reference, onnx, scene, onnx.thresholds, atol, rtol, progress, VARIANTS[variant])
+        chosen = dataclasses.replace(VARIANTS[variant], reference="fp32 onnx" if onnx_reference else "eager torch")
+        result = parity_report(reference, onnx, scene, onnx.thresholds, atol, rtol, progress, chosen)
     result.update(ckpt=None if ckpt is None else str(ckpt), checkpoint_sha256=ckpt_sha, onnx=str(onnx_dir),
                   reference_dir=None if reference_dir is None else str(reference_dir),
-                  precision=onnx.manifest.precision)
+                  precision=onnx.manifest.precision, provider=provider,
+                  precision_hint=(precision_hint or "auto") if provider == "openvino" else None,
+                  compute_precision=onnx.precision)
     click.echo(format_table(result["stepwise"]["graphs"]))
     called = {s["graph"] for s in result["stepwise"]["graphs"]}
     idle = [g for g in GRAPH_NAMES if g not in called]
@@ -141,17 +169,19 @@ def parity(ckpt: str | None, onnx_dir: str, reference_dir: str | None, scene_dir
     if report:
         write_json_atomic(report, _plain(result), indent=1)
         click.echo(f"report written to {report}", err=True)
-    if variant == "int8":
-        click.echo("int8: judged on the graph outputs against the fp32 onnx graphs; emitted tracks and loops are "
-                   "reported, not judged (threshold decisions near birth/keep differ; AMOTA scores them)")
+    if not chosen.judge_tracks:
+        click.echo(f"{variant}: judged on the graph outputs against the {chosen.reference} graphs; emitted tracks "
+                   "and loops are reported, not judged (threshold decisions near birth/keep differ; AMOTA scores "
+                   "them)")
     click.echo("parity: OK" if result["ok"] else "parity: FAILED")
     sys.exit(0 if result["ok"] else 1)
 
 
-def _fp32_reference(onnx: OrtGraphs, onnx_dir: str, reference_dir: str | None, ckpt: str | None, provider: str,
+def _fp32_reference(onnx: CheckedGraphs, onnx_dir: str, reference_dir: str | None, ckpt: str | None, provider: str,
                     stack: contextlib.ExitStack) -> tuple[OrtGraphs, str]:
-    """The fp32 ONNX graphs an int8 artifact is compared with: --reference, or --ckpt exported into a
-    temporary folder (removed with `stack`) -> (graphs, checkpoint sha256)."""
+    """The fp32 onnxruntime graphs an int8 artifact (or OpenVINO's graphs, given --reference) is compared with:
+    --reference, or --ckpt exported into a temporary folder (removed with `stack`) -> (graphs, checkpoint
+    sha256)."""
     if reference_dir is None:
         from export.artifacts import export_model
         from startrack_model.checkpoint import load_checkpoint

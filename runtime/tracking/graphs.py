@@ -1,7 +1,8 @@
 """The narrow interface through which the tracker calls the four graphs; numpy in, numpy out.
 
-Two implementations exist: the eager torch one (startrack_model.eager_graphs.EagerGraphs) and the
-onnxruntime one (runtime.artifacts.ort_graphs.OrtGraphs). The names below are also the ONNX input/output names.
+Three implementations exist: the eager torch one (startrack_model.eager_graphs.EagerGraphs), the onnxruntime
+one (runtime.artifacts.ort_graphs.OrtGraphs) and the OpenVINO one (runtime.artifacts.ov_graphs.OvGraphs). The
+names below are also the ONNX input/output names.
 """
 
 from __future__ import annotations

@@ -118,3 +118,16 @@ def test_the_table_reads_numbers_back_from_json_keys():
     r = json.loads(json.dumps(hand_made()))
     assert format_report([r]) == format_report([hand_made()])
     assert format_report([r]).splitlines()[0] == "== tiny =="
+
+
+def test_the_table_of_an_openvino_run_names_it_and_its_precision():
+    skipped = "skipped: onnxruntime's, not measured with --provider openvino"
+    r = dict(hand_made(), provider="openvino", io_binding=skipped, int8=skipped,
+             precision={"backbone": "bf16", "decoder": "f32", "lmm": "f32", "track_embedding": "f32"},
+             onnxruntime_step=dict(hand_made()["step"][2], step_ms=100.0, backbone_ms=60.0))
+    rows = dict(report_rows(r))
+    assert rows["openvino precision"] == "backbone bf16, decoder f32, lmm f32, track_embedding f32"
+    assert rows["Tracker.step, openvino 2 threads"] == "50.0 ms (T 3-9)"
+    assert rows["Tracker.step eager / openvino"] == "100.0 ms / 50.0 ms (openvino at 0.50 of eager)"
+    assert rows["Tracker.step onnxruntime / openvino"] == "100.0 ms / 50.0 ms (2.00x; backbone 60.0 / 30.0 ms)"
+    assert rows["backbone+decoder IO binding / numpy"] == rows["Tracker.step fp32 / int8"] == skipped

@@ -1,9 +1,12 @@
 """Every module of runtime/ imports with torch made unimportable: a deployment installs no torch."""
 
+import importlib.util
 import pkgutil
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 import runtime
 
@@ -21,7 +24,8 @@ def _runtime_modules() -> list[str]:
 def test_runtime_modules_exist():
     names = _runtime_modules()
     for expected in ("runtime.scenes.reader", "runtime.cli.main", "runtime.tracking.graphs",
-                     "runtime.tracking.model_config", "runtime.artifacts.manifest"):
+                     "runtime.tracking.model_config", "runtime.artifacts.manifest", "runtime.artifacts.ov_graphs",
+                     "runtime.artifacts.providers"):
         assert expected in names
 
 
@@ -38,3 +42,21 @@ def test_every_runtime_module_imports_without_torch():
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("imported")
+
+
+@pytest.mark.skipif(importlib.util.find_spec("openvino") is None, reason="openvino is not installed")
+def test_the_openvino_graphs_run_without_torch():
+    """openvino itself (its frontends included) must not need torch either: the graphs compile and run."""
+    code = (
+        "import sys\n"
+        "sys.modules['torch'] = None\n"
+        "import numpy as np\n"
+        "from runtime.artifacts.ov_graphs import OvGraphs\n"
+        "g = OvGraphs('artifacts/tiny', threads=1, precision_hint='f32')\n"
+        "feats = g.backbone(np.zeros((6, g.config['image_height'], g.config['image_width'], 3), np.uint8))\n"
+        "assert 'torch' not in [m for m, v in sys.modules.items() if v is not None]\n"
+        "print('ran', len(feats))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("ran 3")
