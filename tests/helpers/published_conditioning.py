@@ -116,12 +116,17 @@ def calibrate_batch_norms(sd: dict[str, torch.Tensor], images: np.ndarray, seed:
 
 
 def conditioned_state_dict(kind: str, seed: int = 0, images: np.ndarray | None = None,
-                           lidar2img: np.ndarray | None = None, **sizes) -> OrderedDict:
+                           lidar2img: np.ndarray | None = None, offsets_from_bias: bool = False,
+                           refine_from_bias: bool = False, spread_labels: bool = True, **sizes) -> OrderedDict:
     """The published layout of `kind` (SIZES and QUERIES unless given) with the values above, conditioned on
     images and lidar2img (default structured_images(), nuscenes_like_lidar2img()): BN statistics from the
     images, and the last layer's class biases shifted so that every tracking class's mean logit over the queries
     is CLS_BIAS_MEAN +- CLS_BIAS_STD (that layer's classifier feeds nothing else, so the shift is exact), which
-    spreads the labels over the classes."""
+    spreads the labels over the classes (spread_labels; without it the class biases stay as drawn).
+    offsets_from_bias zeroes the conv_offset weights before the calibration: every deformable offset and mask is
+    then its bias, the same at every pixel. refine_from_bias zeroes the weights of the centre rows (cx, cy, cz) of
+    every layer's last regression Linear: each layer's reference update is then its bias, the same for every
+    query, and no longer feeds the sampled features back into where the next layer samples."""
     images = structured_images() if images is None else images
     lidar2img = nuscenes_like_lidar2img() if lidar2img is None else lidar2img
     sizes = {**SIZES, "queries": QUERIES[kind], **sizes}
@@ -129,7 +134,16 @@ def conditioned_state_dict(kind: str, seed: int = 0, images: np.ndarray | None =
     bn_prefixes = {k.removesuffix(".running_mean") for k, _ in layout if k.endswith(".running_mean")}
     gen = torch.Generator().manual_seed(seed)
     sd = OrderedDict((key, _value(kind, key, shape, bn_prefixes, gen)) for key, shape in layout)
+    if offsets_from_bias:
+        for key in sd:
+            if key.endswith("conv_offset.weight"):
+                sd[key].zero_()
+    if refine_from_bias:
+        for layer in range(sizes["layers"]):
+            sd[f"pts_bbox_head.reg_branches.{layer}.{FINAL_INDEX['reg']}.weight"][[0, 1, 4]] = 0.0
     calibrate_batch_norms(sd, images, seed)
+    if not spread_labels:
+        return sd
     logits = torch.from_numpy(reference_first_frame(kind, sd, images, lidar2img)["logits"])  # [Q, 7]
     rows = list(DETR3D_TRACKING_ROWS) if kind == "detr3d" else list(range(7))
     bias = sd[f"pts_bbox_head.cls_branches.{sizes['layers'] - 1}.{FINAL_INDEX['cls']}.bias"]
