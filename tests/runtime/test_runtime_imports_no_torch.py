@@ -1,12 +1,9 @@
 """Every module of runtime/ imports with torch made unimportable: a deployment installs no torch."""
 
-import importlib.util
 import pkgutil
 import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 import runtime
 
@@ -44,7 +41,6 @@ def test_every_runtime_module_imports_without_torch():
     assert r.stdout.startswith("imported")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("openvino") is None, reason="openvino is not installed")
 def test_the_openvino_graphs_run_without_torch():
     """openvino itself (its frontends included) must not need torch either: the graphs compile and run."""
     code = (

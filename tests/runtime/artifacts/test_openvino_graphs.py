@@ -7,25 +7,24 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import openvino as ov
 import pytest
 
-ov = pytest.importorskip("openvino")
-
-from export.parity import DEFAULT_TOLERANCES, call_graph, diff_stats, tolerance_for  # noqa: E402
-from runtime.artifacts import ov_graphs  # noqa: E402
-from runtime.artifacts.ort_graphs import OrtGraphs  # noqa: E402
-from runtime.artifacts.ov_graphs import OvGraphs  # noqa: E402
-from runtime.core.errors import InputError  # noqa: E402
-from runtime.scenes.reader import read_scene  # noqa: E402
-from runtime.scenes.synth import write_scene  # noqa: E402
-from runtime.tracking.graphs import GRAPH_NAMES  # noqa: E402
-from runtime.tracking.preprocess import preprocess_frame  # noqa: E402
-from runtime.tracking.thresholds import TrackerThresholds  # noqa: E402
-from runtime.tracking.track_scene import track_scene  # noqa: E402
+from export.parity import DEFAULT_TOLERANCES, call_graph, diff_stats, tolerance_for
+from runtime.artifacts import ov_graphs
+from runtime.artifacts.ort_graphs import OrtGraphs
+from runtime.artifacts.ov_graphs import OvGraphs
+from runtime.core.errors import InputError
+from runtime.scenes.reader import read_scene
+from runtime.scenes.synth import write_scene
+from runtime.tracking.graphs import GRAPH_NAMES
+from runtime.tracking.preprocess import preprocess_frame
+from runtime.tracking.thresholds import TrackerThresholds
+from runtime.tracking.track_scene import track_scene
 
 SHIPPED = Path(__file__).resolve().parents[3] / "artifacts" / "tiny"
 LOW = TrackerThresholds(birth=0.1, keep=0.1)  # tracks from the first frame on, so every graph runs at T > 0
-NATIVE_BF16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+NATIVE_BF16 = ov_graphs.cpu_has_bf16(ov.Core())
 
 
 @pytest.fixture(scope="module")
@@ -93,10 +92,15 @@ def test_the_precision_is_the_one_asked_and_read_back(f32):
     assert f"precision hint auto: backbone {expected['backbone']}, decoder f32" in auto.summary()
 
 
-@pytest.mark.skipif(not NATIVE_BF16, reason="this CPU has no native bf16")
-def test_bf16_asked_on_a_cpu_with_it_puts_the_backbone_in_bf16():
-    assert OvGraphs(SHIPPED, precision_hint="bf16").precision == {"backbone": "bf16", "decoder": "f32", "lmm": "f32",
-                                                                  "track_embedding": "f32"}
+def test_bf16_asked_puts_the_backbone_in_bf16_where_the_cpu_has_it_and_is_refused_elsewhere():
+    wanted = {"backbone": "bf16", "decoder": "f32", "lmm": "f32", "track_embedding": "f32"}
+    assert ov_graphs.plan_precision("bf16", True) == wanted
+    if NATIVE_BF16:
+        assert OvGraphs(SHIPPED, precision_hint="bf16").precision == wanted
+    else:
+        with pytest.raises(InputError) as e:
+            OvGraphs(SHIPPED, precision_hint="bf16")
+        assert e.value.field == "--precision-hint"
 
 
 def test_without_native_bf16_auto_is_f32_and_bf16_is_refused(monkeypatch):

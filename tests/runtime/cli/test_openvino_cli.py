@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import openvino
 import pytest
 from click.testing import CliRunner
 
@@ -19,10 +20,6 @@ ROOT = Path(__file__).resolve().parents[3]
 SHIPPED = ROOT / "artifacts" / "tiny"
 LOW = ["--birth", "0.1", "--keep", "0.1"]  # boxes in every frame, so equal results say something
 F32_LINE = "precision hint f32: backbone f32, decoder f32, lmm f32, track_embedding f32"
-
-
-def openvino():
-    return pytest.importorskip("openvino")
 
 
 def run(*args):
@@ -48,7 +45,6 @@ def ort_tracks(scene, tmp_path_factory):
 
 
 def test_infer_at_f32_gives_the_tracks_of_onnxruntime(scene, ort_tracks, tmp_path):
-    openvino()
     r = run("infer", "--onnx", SHIPPED, "--scene", scene, "--out", tmp_path / "ov.json", *LOW,
             "--provider", "openvino", "--precision-hint", "f32")
     assert r.exit_code == 0, r.output
@@ -60,14 +56,13 @@ def test_infer_at_f32_gives_the_tracks_of_onnxruntime(scene, ort_tracks, tmp_pat
 
 
 def test_infer_prints_the_precision_auto_chose(scene, tmp_path):
-    native = "BF16" in openvino().Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    native = ov_graphs.cpu_has_bf16(openvino.Core())
     r = run("infer", "--onnx", SHIPPED, "--scene", scene, "--out", tmp_path / "ov.json", "--provider", "openvino")
     assert r.exit_code == 0, r.output
     assert f"precision hint auto: backbone {'bf16' if native else 'f32'}, decoder f32," in r.stderr
 
 
 def test_infer_jobs_open_the_graphs_in_each_worker(tmp_path):
-    openvino()
     for i in range(2):
         write_scene(tmp_path / "split", 7, i, 2, 352, 192)
     base = ["infer", "--onnx", SHIPPED, "--scenes", tmp_path / "split", *LOW, "--provider", "openvino",
@@ -80,8 +75,6 @@ def test_infer_jobs_open_the_graphs_in_each_worker(tmp_path):
 
 
 def test_parity_at_f32_against_the_eager_model_passes(scene, tmp_path):
-    openvino()
-    pytest.importorskip("torch")
     r = run("parity", "--ckpt", ROOT / "artifacts" / "tiny.pt", "--onnx", SHIPPED, "--scene", scene,
             "--provider", "openvino", "--precision-hint", "f32", "--report", tmp_path / "report.json")
     assert r.exit_code == 0, r.output
@@ -93,7 +86,7 @@ def test_parity_at_f32_against_the_eager_model_passes(scene, tmp_path):
 
 
 def test_parity_auto_against_the_onnxruntime_graphs_passes_at_its_variant(scene, tmp_path):
-    native = "BF16" in openvino().Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    native = ov_graphs.cpu_has_bf16(openvino.Core())
     r = run("parity", "--reference", SHIPPED, "--onnx", SHIPPED, "--scene", scene, "--provider", "openvino",
             "--report", tmp_path / "report.json")
     assert r.exit_code == 0, r.output
@@ -111,7 +104,6 @@ def test_a_precision_hint_without_openvino_is_one_line(scene, tmp_path):
 
 
 def test_bf16_on_a_cpu_without_it_is_one_line(scene, tmp_path, monkeypatch):
-    openvino()
     monkeypatch.setattr(ov_graphs, "cpu_has_bf16", lambda core: False)
     r = run("infer", "--onnx", SHIPPED, "--scene", scene, "--out", tmp_path / "x.json", "--provider", "openvino",
             "--precision-hint", "bf16")
