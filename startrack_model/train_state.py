@@ -90,11 +90,6 @@ class StateFields(Fields):
             self.fail(field, f"must be {allowed}, got {show_number(v)}")
         return v
 
-    def boolean(self, v, field: str) -> bool:
-        if not isinstance(v, bool):
-            self.fail(field, f"expected true or false, got {v!r:.40}")
-        return v
-
     def tensor(self, v, field: str, shape, dtype: torch.dtype, allowed: Range | None = None,
                of: str = "") -> torch.Tensor:
         """A dense tensor of exactly shape and dtype (those of the parameter named `of`, if given); a floating
