@@ -9,12 +9,16 @@ Tracker.step over one warm-up frame and --frames timed frames; the medians and t
 untrained one as above; the detr3d_r101 preset (DETR3D as published) untrained at --published-size. Scenes are
 rendered at 800x450 whatever the model size, so the real decode + resize path is measured. Medians over the frames
 after the first:
-preprocessing (parallel and serial decode; JPEG reduced decode for comparison only), per-graph time and share
+preprocessing (parallel and serial decode; the reduced and the exact decode), per-graph time and share
 of Tracker.step, the decoder at T = 0/50/200/500 random track rows, eager vs onnxruntime, fp32 vs int8
 (--int8 DIR, the tiny preset's int8 artifacts), 1 vs 2 threads, IO binding vs numpy features, the backbone's
 GFLOP/s against the measured fp32 MatMul peak, and end to end (JPEG files in, tracks out, through track_scene
 with prefetch on, off, and on with a serial decode; JSON writing timed too): frames per second against the goal
 of 25, host share (wall per frame less the graphs' own time, over the wall) and process CPU time per frame.
+Then one end-to-end column per backend, each with the exact and the reduced decode (--decode): onnxruntime fp32,
+onnxruntime int8 (with --int8), OpenVINO f32 and OpenVINO bf16 (the auto plan: the backbone in bf16; only on a CPU
+with native bf16, the column absent elsewhere), as fps and the ratio to the graphs' floor (the graphs alone on
+preprocessed frames, nothing decoding beside them, over the wall per frame end to end).
 It refuses to start (exit 3) when the 1-minute load average is above 0.5, unless --allow-busy.
 
 --provider openvino measures OpenVINO's graphs (at --precision-hint, default auto: the backbone in bf16 where the
@@ -215,7 +219,7 @@ def time_io_binding(ort_graphs, images, ego_to_img, repeats: int) -> dict:
             "same_outputs": same}
 
 
-def time_end_to_end(graphs, scene, thresholds, prefetch: bool, out_json: Path) -> dict:
+def time_end_to_end(graphs, scene, thresholds, prefetch: bool, out_json: Path, decode: str = "reduced") -> dict:
     """track_scene (JPEG files in, tracks out) then the JSON; steady state from the second frame: the wall and
     the process CPU time between consecutive frames' backbone starts, and the graphs' time within them (the
     scene needs at least 4 frames)."""
@@ -224,7 +228,7 @@ def time_end_to_end(graphs, scene, thresholds, prefetch: bool, out_json: Path) -
 
     timed = TimedGraphs(graphs)
     start = time.perf_counter()
-    results = track_scene(timed, scene, thresholds, progress=False, prefetch=prefetch)
+    results = track_scene(timed, scene, thresholds, progress=False, prefetch=prefetch, decode=decode)
     end = time.perf_counter()
     write_submission(out_json, results)
     json_s = time.perf_counter() - end
@@ -237,27 +241,29 @@ def time_end_to_end(graphs, scene, thresholds, prefetch: bool, out_json: Path) -
     wall = statistics.median(walls)
     graph = statistics.median(graphs_s)
     n = len(scene.frames)
-    return {"prefetch": prefetch, "wall_ms": wall * 1e3, "graphs_ms": graph * 1e3, "host_share": (wall - graph) / wall,
+    return {"prefetch": prefetch, "decode": decode, "wall_ms": wall * 1e3, "graphs_ms": graph * 1e3,
+            "host_share": (wall - graph) / wall,
             "cpu_ms": median_ms(cpu), "fps": 1.0 / wall,
             "fps_overall": n / (end - start + json_s), "json_ms_per_frame": json_s / n * 1e3,
             "boxes": sum(map(len, results.values()))}
 
 
 def time_preprocessing(scene, config: dict) -> dict:
-    """ms per frame of preprocess_frame, parallel (default) and serial decode, and of decode + resize to the
-    model size with a full JPEG decode vs libjpeg's 1/2 scale (IMREAD_REDUCED_COLOR_2; measured only, not used:
-    its pixels differ from a full decode + INTER_AREA, which training saw)."""
+    """ms per frame of preprocess_frame, parallel (default) and serial decode, each with the reduced (default)
+    and the exact decode, and of decode + resize to the model size with a full JPEG decode vs libjpeg's 1/2 scale
+    (IMREAD_REDUCED_COLOR_2, what --decode reduced uses) in one thread, with their mean pixel difference."""
     import cv2
 
     from runtime.tracking.preprocess import camera_order, resize_image
 
     frames = scene.frames[1:] or scene.frames
     out = {}
-    for key, threads in (("parallel_ms", None), ("serial_ms", 1)):
+    for key, threads, decode in (("parallel_ms", None, "reduced"), ("serial_ms", 1, "reduced"),
+                                 ("exact_parallel_ms", None, "exact"), ("exact_serial_ms", 1, "exact")):
         seconds = []
         for frame in frames:
             start = time.perf_counter()
-            preprocess_frame(scene, frame, config, threads=threads)
+            preprocess_frame(scene, frame, config, threads=threads, decode=decode)
             seconds.append(time.perf_counter() - start)
         out[key] = median_ms(seconds)
     width, height = config["image_width"], config["image_height"]
@@ -390,7 +396,46 @@ def report_preset(name: str, size, n_frames: int, threads: int, int8_dir: str | 
                                                    work / f"{name}-{key}.json")
         finally:
             preprocess.DECODE_THREADS = default
+    r["backends"] = time_backends(artifacts, int8_dir if isinstance(r["int8"], dict) else None, threads, scene,
+                                  frames, thresholds, work / name)
     return r
+
+
+def backend_variants(artifacts, int8_dir: str | None, threads: int) -> dict:
+    """column -> the graphs, or why the column is absent: onnxruntime fp32 and int8 (--int8), OpenVINO f32 and
+    bf16 (only where the CPU computes bf16 natively; elsewhere absent, never a zero)."""
+    from runtime.artifacts.ort_graphs import OrtGraphs
+
+    out = {"onnxruntime fp32": OrtGraphs(artifacts, threads=threads),
+           "onnxruntime int8": OrtGraphs(int8_dir, threads=threads) if int8_dir else "absent: no --int8 DIR"}
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        out["OpenVINO f32"] = out["OpenVINO bf16"] = "absent: openvino is not installed"
+        return out
+    from runtime.artifacts.ov_graphs import OvGraphs
+
+    out["OpenVINO f32"] = OvGraphs(artifacts, threads=threads, precision_hint="f32")
+    ov = OvGraphs(artifacts, threads=threads, precision_hint="auto")
+    out["OpenVINO bf16"] = ov if ov.native_bf16 else "absent: this CPU has no native bf16 (AMX or AVX512-BF16)"
+    return out
+
+
+def time_backends(artifacts, int8_dir: str | None, threads: int, scene, frames, thresholds, work: Path) -> dict:
+    """column -> {"floor_ms": the graphs alone (Tracker.step's graphs on preprocessed frames, nothing decoding
+    beside them), decode: time_end_to_end with prefetch on} for each backend variant and both decodes, in one run;
+    a column that cannot run here holds the reason instead."""
+    out = {}
+    for column, graphs in backend_variants(artifacts, int8_dir, threads).items():
+        if isinstance(graphs, str):
+            out[column] = graphs
+            continue
+        out[column] = {"floor_ms": time_steps(graphs, frames, thresholds)["graphs_ms"]}
+        out[column].update({decode: time_end_to_end(graphs, scene, thresholds, True, work.with_name(
+            f"{work.name}-{column.replace(' ', '_')}-{decode}.json"), decode=decode) for decode in ("exact", "reduced")})
+        if hasattr(graphs, "precision"):
+            out[column]["precision"] = graphs.precision
+    return out
 
 
 # ------------------------------------------------------------------------------------------------------ table
@@ -413,8 +458,14 @@ def report_rows(r: dict) -> list[tuple[str, str]]:
     rows = [("model / input / scene", f"{r['model']} / {r['input']} / {r['scene']}"),
             ("preprocessing parallel / serial decode", f"{_ms(pre['parallel_ms'])} / {_ms(pre['serial_ms'])} "
                                                        f"({pre['parallel_ms'] / pre['serial_ms']:.2f}x)")]
+    if "exact_parallel_ms" in pre:
+        rows.append(("preprocessing exact / reduced decode, parallel",
+                     f"{_ms(pre['exact_parallel_ms'])} / {_ms(pre['parallel_ms'])} "
+                     f"({pre['parallel_ms'] / pre['exact_parallel_ms']:.2f}x); serial "
+                     f"{_ms(pre['exact_serial_ms'])} / {_ms(pre['serial_ms'])} "
+                     f"({pre['serial_ms'] / pre['exact_serial_ms']:.2f}x)"))
     red = pre["reduced"]
-    rows.append(("decode+resize full / JPEG 1/2 (not used)",
+    rows.append(("decode+resize full / JPEG 1/2, one thread",
                  red if isinstance(red, str) else f"{_ms(red['full_ms'])} / {_ms(red['reduced2_ms'])} "
                  f"({red['ratio']:.2f}x, mean |pixel diff| {red['mean_abs_pixel_diff']:.2f})"))
     backend = {"cpu": "onnxruntime"}.get(r.get("provider", "cpu"), r.get("provider"))
@@ -467,6 +518,14 @@ def report_rows(r: dict) -> list[tuple[str, str]]:
                      f"{e['fps']:.1f} fps ({meets} the goal of {GOAL_FPS:.0f}; overall {e['fps_overall']:.1f}), "
                      f"{_ms(e['wall_ms'])} a frame, graphs {_ms(e['graphs_ms'])}, host {100 * e['host_share']:.1f} %, "
                      f"CPU {_ms(e['cpu_ms'])} a frame"))
+    for column, by_decode in r.get("backends", {}).items():
+        if isinstance(by_decode, str):
+            rows.append((f"end to end, {column}", by_decode))
+            continue
+        floor = by_decode["floor_ms"]
+        cells = [f"{d} {by_decode[d]['fps']:.1f} fps ({floor / by_decode[d]['wall_ms']:.2f} of the floor)"
+                 for d in ("exact", "reduced")]
+        rows.append((f"end to end, {column}", f"graphs alone {1e3 / floor:.1f} fps; " + "; ".join(cells)))
     off = r["end_to_end"].get("prefetch_off")
     if off is not None:
         rows.append(("  preprocessing share, prefetch off", f"{100 * pre['parallel_ms'] / off['wall_ms']:.0f} %"))

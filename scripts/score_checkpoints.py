@@ -26,6 +26,7 @@ import click
 import numpy as np
 import torch
 
+from runtime.cli.options import decode_option
 from runtime.core.atomic_io import write_json_atomic
 from runtime.evaluation.metrics import TABLE_COLUMNS, evaluate
 from runtime.evaluation.submission import write_submission
@@ -80,12 +81,12 @@ class WithProposals(CachedBackbone):
 
 
 def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Path,
-          proposals: tuple[DenseAuxHead, int, float] | None = None) -> list[dict]:
+          proposals: tuple[DenseAuxHead, int, float] | None = None, decode: str = "reduced") -> list[dict]:
     model, _, _ = load_checkpoint(ckpt)
     graphs = EagerGraphs(model)
     per_scene = []
     for scene in scenes:
-        frames = [preprocess_frame(scene, fr, graphs.config) for fr in scene.frames]
+        frames = [preprocess_frame(scene, fr, graphs.config, decode=decode) for fr in scene.frames]
         per_scene.append((scene, frames, [graphs.backbone(images) for images, _ in frames]))
     rows = []
     for th in thresholds:
@@ -101,7 +102,7 @@ def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Pa
             boxes += sum(map(len, results.values()))
         row = {"checkpoint": str(ckpt), "step": int(read_checkpoint(ckpt)["meta"].get("step", 0)),
                "birth": th.birth, "keep": th.keep, "nms_radius": th.nms_radius,
-               "score_range_scale": th.score_range_scale, "boxes": boxes}
+               "score_range_scale": th.score_range_scale, "decode": decode, "boxes": boxes}
         if proposals:
             row.update(proposals=proposals[1], proposal_min_score=proposals[2])
         if boxes:
@@ -173,7 +174,8 @@ def plot(rows: list[dict], path: Path, label_of) -> None:
 @click.option("--proposals", "proposal_spec", default=None, metavar="K/MIN_SCORE",
               help="Experiment: add K heatmap-initialised queries (needs --aux-from).")
 @click.option("--aux-from", default=None, help="Training checkpoint whose auxiliary head makes the proposals.")
-def main(checkpoints, scenes, out, pairs, threads, plot_path, label_from_dir, proposal_spec, aux_from):
+@decode_option
+def main(checkpoints, scenes, out, pairs, threads, plot_path, label_from_dir, proposal_spec, aux_from, decode):
     torch.set_num_threads(threads)
     thresholds = [parse_thresholds(p) for p in pairs]
     proposals = None
@@ -187,7 +189,7 @@ def main(checkpoints, scenes, out, pairs, threads, plot_path, label_from_dir, pr
     rows = json.loads(out_path.read_text()) if out_path.exists() else []
     with tempfile.TemporaryDirectory() as tmp:
         for ckpt in checkpoints:
-            rows += score(Path(ckpt), scene_objs, thresholds, Path(tmp), proposals)
+            rows += score(Path(ckpt), scene_objs, thresholds, Path(tmp), proposals, decode)
             write_json_atomic(out_path, rows, indent=1)
     if plot_path:
         label_of = (lambda r: Path(r["checkpoint"]).parent.name) if label_from_dir else (

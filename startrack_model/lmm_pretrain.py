@@ -15,7 +15,7 @@ from runtime.core.geometry import ego_motion, object_motion, rigid_to_9d
 from runtime.core.progress import progressbar
 from runtime.scenes.reader import read_scene
 from runtime.scenes.scene import Scene
-from runtime.tracking.preprocess import model_to_world, preprocess_frame
+from runtime.tracking.preprocess import DEFAULT_DECODE, model_to_world, preprocess_frame
 from runtime.tracking.thresholds import TrackerThresholds
 from runtime.tracking.tracker import Tracker
 from startrack_model.checkpoint import load_checkpoint, save_checkpoint
@@ -44,7 +44,7 @@ class LmmPairs:
 
 
 def collect_pairs(model: StarTrack, scenes: list[Scene], thresholds: TrackerThresholds = TrackerThresholds(),
-                  progress: bool = False) -> LmmPairs:
+                  progress: bool = False, decode: str = DEFAULT_DECODE) -> LmmPairs:
     """Track every scene with the inference loop (LMM bypassed). A pair is stored for each track shown at t
     (score >= keep) that is still in the table after frame t+1; the transforms are the ones Tracker.predict
     computes for it. Only tracks still shown at t+1 (score >= keep there too) count: a missed track's query
@@ -59,7 +59,7 @@ def collect_pairs(model: StarTrack, scenes: list[Scene], thresholds: TrackerThre
             tracker = Tracker(graphs, thresholds)
             for frame in scene.frames:
                 before, prev_pose, prev_time = tracker.tracks, tracker.prev_pose, tracker.prev_timestamp_us
-                images, ego_to_img = preprocess_frame(scene, frame, graphs.config)
+                images, ego_to_img = preprocess_frame(scene, frame, graphs.config, decode=decode)
                 tracker.step(images, ego_to_img, model_to_world(scene, frame, graphs.config), frame.timestamp_us)
                 if shown is not None:
                     shown.update(1)
@@ -126,14 +126,14 @@ def fit_lmm(model: StarTrack, pairs: LmmPairs, *, steps: int, lr: float = 1e-3, 
 
 def pretrain_lmm(*, data: str | Path, init: str | Path, out: str | Path, steps: int, lr: float = 1e-3,
                  seed: int = 0, thresholds: TrackerThresholds = TrackerThresholds(),
-                 progress: bool = True) -> tuple[float, float, int]:
+                 progress: bool = True, decode: str = DEFAULT_DECODE) -> tuple[float, float, int]:
     """The `startrack train --pretrain-lmm` stage: checkpoint `init` -> `out` with a fitted LMM, everything
     else bit for bit unchanged. -> (MSE before, MSE after, number of pairs)."""
     scenes = [read_scene(p, check_images=False) for p in find_scenes(data)]
     if Path(out).exists():
         raise InputError(out, "--out", "exists; choose another path")
     model, cfg, digest = load_checkpoint(init)
-    pairs = collect_pairs(model, scenes, thresholds, progress=progress)
+    pairs = collect_pairs(model, scenes, thresholds, progress=progress, decode=decode)
     if len(pairs) == 0:
         raise InputError(init, "model", "the tracker kept no track over two frames, so there is nothing to fit "
                                         "the LMM to (train the model first)")

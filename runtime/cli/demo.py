@@ -11,7 +11,7 @@ import click
 
 from runtime.artifacts.checked_graphs import CheckedGraphs
 from runtime.artifacts.providers import open_graphs
-from runtime.cli.options import PATH, provider_options, user_errors
+from runtime.cli.options import PATH, decode_option, provider_options, user_errors
 from runtime.core.atomic_io import atomic_dir, check_output
 from runtime.core.errors import InputError
 from runtime.core.progress import progressbar
@@ -49,8 +49,10 @@ def is_demo_output(path: Path) -> bool:
               help="Synthetic world seed; the default is held out from training.")
 @click.option("--video/--no-video", default=True, show_default=True, help="Also render demo.mp4.")
 @provider_options
+@decode_option
 @user_errors
-def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool, provider: str, precision_hint: str | None):
+def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool, provider: str, precision_hint: str | None,
+         decode: str):
     """Synthesize a held-out scene, track it with the ONNX graphs, score it with the official nuScenes metrics,
     and render the result. Exit 1 when nothing was tracked (2 stays for bad input). The output folder is replaced
     whole: it holds one run's files, never a mix of two."""
@@ -66,7 +68,7 @@ def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool, provider:
     if provider == "openvino":
         click.echo(graphs.summary(), err=True)
     with atomic_dir(out_dir, "--out", force=earlier) as tmp:
-        boxes, scene_name = _run(graphs, tmp, out_dir, frames, seed, video)
+        boxes, scene_name = _run(graphs, tmp, out_dir, frames, seed, video, decode)
     written = ["tracks.json"] + (["metrics.json"] if boxes else []) + (["video.mp4"] if video else [])
     click.echo(f"wrote {', '.join(str(out_dir / name) for name in written)} (scene: {out_dir / 'scenes' / scene_name})")
     if not boxes:
@@ -74,12 +76,13 @@ def demo(out: str, onnx_dir: str, frames: int, seed: int, video: bool, provider:
         sys.exit(1)
 
 
-def _run(graphs: CheckedGraphs, tmp: Path, out_dir: Path, frames: int, seed: int, video: bool) -> tuple[int, str]:
+def _run(graphs: CheckedGraphs, tmp: Path, out_dir: Path, frames: int, seed: int, video: bool,
+         decode: str) -> tuple[int, str]:
     """The demo's files, written into tmp (which becomes out_dir) -> (boxes tracked, the scene's name)."""
     with progressbar(length=frames, label="synthesizing a held-out scene") as bar:
         scene_dir = write_scene(tmp / "scenes", seed, 0, frames, 800, 450, on_frame=lambda: bar.update(1))
     scene = read_scene(scene_dir)
-    results = track_scene(graphs, scene, graphs.thresholds)
+    results = track_scene(graphs, scene, graphs.thresholds, decode=decode)
     write_submission(tmp / "tracks.json", results)
     boxes = sum(map(len, results.values()))
     click.echo(f"tracked {scene.name}: {boxes} boxes over {len(results)} frames -> {out_dir / 'tracks.json'}",

@@ -14,7 +14,7 @@ import click
 
 from runtime.artifacts.checked_graphs import CheckedGraphs
 from runtime.artifacts.providers import open_graphs
-from runtime.cli.options import PATH, check_score_options, provider_options, user_errors
+from runtime.cli.options import PATH, check_score_options, decode_option, provider_options, user_errors
 from runtime.core.atomic_io import check_output
 from runtime.core.errors import InputError
 from runtime.core.progress import progressbar
@@ -45,13 +45,15 @@ def shard_of(scenes: list[Path], shard: tuple[int, int]) -> list[Path]:
 
 
 def _start_worker(onnx_dir: str, provider: str, threads: int | None, precision_hint: str | None,
-                  thresholds: dict) -> None:
+                  thresholds: dict, decode: str) -> None:
     _WORKER["graphs"] = open_graphs(onnx_dir, provider, threads, precision_hint)
     _WORKER["thresholds"] = TrackerThresholds.from_dict(thresholds)
+    _WORKER["decode"] = decode
 
 
 def _track_dir(scene_dir: str) -> tuple[str, dict]:
-    return scene_dir, track_scene(_WORKER["graphs"], read_scene(scene_dir), _WORKER["thresholds"], progress=False)
+    return scene_dir, track_scene(_WORKER["graphs"], read_scene(scene_dir), _WORKER["thresholds"], progress=False,
+                                  decode=_WORKER["decode"])
 
 
 @click.command("infer")
@@ -66,6 +68,7 @@ def _track_dir(scene_dir: str) -> tuple[str, dict]:
               help="With --scenes: only shard i of N (i/N, 0 <= i < N) of the scenes sorted by path; "
                    "`startrack merge` joins the shards' outputs into the same bytes as one run.")
 @provider_options
+@decode_option
 @click.option("--threads", type=click.IntRange(min=1), default=None,
               help="Threads per job of each graph (onnxruntime's intra-op threads, OpenVINO's "
                    "INFERENCE_NUM_THREADS; default: the cores divided among the jobs).")
@@ -79,7 +82,8 @@ def _track_dir(scene_dir: str) -> tuple[str, dict]:
               help="Override the manifest's score decay with range, in metres (0 = off).")
 @user_errors
 def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: str, jobs: int, shard: str | None,
-          provider: str, precision_hint: str | None, threads: int | None, oversubscribe: bool, birth: float | None,
+          provider: str, precision_hint: str | None, decode: str, threads: int | None, oversubscribe: bool,
+          birth: float | None,
           keep: float | None, max_misses: int | None, nms_radius: float | None, score_range_scale: float | None):
     """Track one scene (--scene) or many (--scenes) with the ONNX graphs; thresholds come from the manifest
     unless overridden."""
@@ -105,7 +109,7 @@ def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: st
                  if v is not None}
     thresholds = TrackerThresholds.from_dict({**graphs.thresholds.to_dict(), **overrides}, source="<command line>")
     if scene_dir is not None:
-        results = track_scene(graphs, read_scene(scene_dir), thresholds)
+        results = track_scene(graphs, read_scene(scene_dir), thresholds, decode=decode)
     else:
         found = find_scene_dirs(scenes)
         dirs = [str(d) for d in shard_of(found, parse_shard(shard))]
@@ -113,13 +117,13 @@ def infer(onnx_dir: str, scene_dir: str | None, scenes: tuple[str, ...], out: st
             raise InputError("<command line>", "--shard", f"shard {shard} holds no scene: there are {len(found)}, "
                              "so use fewer shards than scenes")
         read = [read_scene(d) for d in dirs]  # every scene is valid before the first is tracked
-        results = _track_many(read, graphs, onnx_dir, (provider, threads, precision_hint), thresholds, jobs)
+        results = _track_many(read, graphs, onnx_dir, (provider, threads, precision_hint), thresholds, jobs, decode)
     write_submission(out, results)
     click.echo(f"wrote {sum(map(len, results.values()))} boxes over {len(results)} frames to {out}", err=True)
 
 
 def _track_many(scenes: list, graphs: CheckedGraphs, onnx_dir: str, backend: tuple, thresholds: TrackerThresholds,
-                jobs: int) -> dict:
+                jobs: int, decode: str) -> dict:
     """Every scene as an independent job, results merged by token (the same bytes whatever the jobs). In a
     pool each worker reads its scene again: a process gets a path, not the parent's Scene; and opens the graphs
     again with backend = (provider, threads, precision hint)."""
@@ -127,13 +131,13 @@ def _track_many(scenes: list, graphs: CheckedGraphs, onnx_dir: str, backend: tup
     with progressbar(length=len(scenes), label="scenes") as bar:
         if jobs == 1 or len(scenes) <= 1:
             for scene in scenes:
-                parts[str(scene.root)] = track_scene(graphs, scene, thresholds, progress=False)
+                parts[str(scene.root)] = track_scene(graphs, scene, thresholds, progress=False, decode=decode)
                 bar.update(1)
         else:
             # spawn, not fork: the parent already runs the backend's thread pools
             with ProcessPoolExecutor(max_workers=min(jobs, len(scenes)), initializer=_start_worker,
                                      mp_context=multiprocessing.get_context("spawn"),
-                                     initargs=(onnx_dir, *backend, thresholds.to_dict())) as pool:
+                                     initargs=(onnx_dir, *backend, thresholds.to_dict(), decode)) as pool:
                 for d, results in pool.map(_track_dir, [str(scene.root) for scene in scenes]):
                     parts[d] = results
                     bar.update(1)

@@ -59,6 +59,15 @@ def provider_options(fn):
                              'OpenVINO on the CPU (pip install "startrack[openvino]").')(fn)
 
 
+def decode_option(fn):
+    """--decode (runtime.tracking.preprocess.DECODES): how camera images become the model's input."""
+    return click.option("--decode", type=click.Choice(("reduced", "exact")), default="reduced", show_default=True,
+                        help="reduced: a JPEG at least twice the model input on both axes (even sides) is decoded "
+                             "by libjpeg at half size, then resized (about half the decode cost, mean pixel "
+                             "difference about 0.5 of 255); exact: every image decoded at full size. Train and "
+                             "infer with the same.")(fn)
+
+
 def check_score_options(**options) -> None:
     """Tracker thresholds given on the command line: --birth and --keep are scores in [0, 1], --max-misses
     an integer >= 1, --nms-radius metres in [0, 100] and --score-range-scale metres in [0, 10000] (None: not

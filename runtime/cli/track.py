@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from runtime.cli.options import PATH, check_score_options, user_errors
+from runtime.cli.options import PATH, check_score_options, decode_option, user_errors
 from runtime.core.atomic_io import check_output
 from runtime.core.errors import InputError
 from runtime.evaluation.submission import write_submission
@@ -31,9 +31,10 @@ from runtime.tracking.track_scene import track_scene
                    "metres to a higher-scoring one is hidden, and a fresh query there is not born.")
 @click.option("--score-range-scale", type=float, default=TrackerThresholds.score_range_scale, show_default=True,
               help="Written scores decay as exp(-range / this many metres); no tracker decision uses it (0 = off).")
+@decode_option
 @user_errors
 def track(ckpt: str, scene_dir: str, out: str, birth: float, keep: float, max_misses: int, nms_radius: float,
-          score_range_scale: float):
+          score_range_scale: float, decode: str):
     """Track one scene with the eager model and write the boxes in the world frame."""
     check_output(out, "--out", inputs=[("--ckpt", ckpt), ("--scene", scene_dir)])
     check_score_options(birth=birth, keep=keep, max_misses=max_misses, nms_radius=nms_radius,
@@ -48,6 +49,6 @@ def track(ckpt: str, scene_dir: str, out: str, birth: float, keep: float, max_mi
     from startrack_model.eager_graphs import EagerGraphs
 
     model, _, _ = load_checkpoint(ckpt)
-    results = track_scene(EagerGraphs(model), scene, thresholds)
+    results = track_scene(EagerGraphs(model), scene, thresholds, decode=decode)
     write_submission(out, results)
     click.echo(f"wrote {sum(map(len, results.values()))} boxes over {len(results)} frames to {out}", err=True)

@@ -17,6 +17,8 @@ from runtime.scenes.scene import Camera, Frame, Scene
 # The stored pixel grid is what the intrinsics describe, and what the header declares: an EXIF rotation
 # would make the decoded size differ from both.
 _IMREAD_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+# libjpeg's DCT scaling: a JPEG decoded straight to half its size (about half the cost of a full decode).
+_IMREAD_HALF_FLAGS = cv2.IMREAD_REDUCED_COLOR_2 | cv2.IMREAD_IGNORE_ORIENTATION
 
 
 def check_image_file(path: Path, field: str, camera: Camera) -> None:
@@ -51,28 +53,38 @@ def _read_checked(scene: Scene, frame: Frame, cam: str) -> tuple[Path, str, byte
                                            scene.cameras[cam])
 
 
-def _decode(data: bytes) -> np.ndarray | None:
-    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _IMREAD_FLAGS)
+def _decode(data: bytes, half: bool) -> np.ndarray | None:
+    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _IMREAD_HALF_FLAGS if half else _IMREAD_FLAGS)
 
 
-def decode_image_unchecked(scene: Scene, frame: Frame, cam: str) -> np.ndarray | None:
+def _decoded_size(camera: Camera, half: bool) -> tuple[int, int]:
+    """(height, width) of the decode: the declared size, or half of it (rounded up, as libjpeg scales)."""
+    if half:
+        return (camera.height + 1) // 2, (camera.width + 1) // 2
+    return camera.height, camera.width
+
+
+def decode_image_unchecked(scene: Scene, frame: Frame, cam: str, half: bool = False) -> np.ndarray | None:
     """load_image without its stderr capture, for a caller that holds one around several decodes: the header is
     checked the same way (an InputError), but a decode that fails or disagrees with the header gives None, and
     the decoder's own complaints are left on stderr for the caller to judge (then redo it with load_image)."""
-    _, _, data, _ = _read_checked(scene, frame, cam)
-    img = _decode(data)
-    c = scene.cameras[cam]
-    return None if img is None or img.shape[:2] != (c.height, c.width) else img
+    _, _, data, kind = _read_checked(scene, frame, cam)
+    half = half and kind == "JPEG"
+    img = _decode(data, half)
+    return None if img is None or img.shape[:2] != _decoded_size(scene.cameras[cam], half) else img
 
 
-def load_image(scene: Scene, frame: Frame, cam: str) -> np.ndarray:
+def load_image(scene: Scene, frame: Frame, cam: str, half: bool = False) -> np.ndarray:
     """Decode one camera image as uint8 [H, W, 3] BGR. Its header is checked first (JPEG or PNG, the declared
-    size), so nothing larger than the declared size is ever decoded; corrupt data is refused in one line."""
+    size), so nothing larger than the declared size is ever decoded; corrupt data is refused in one line.
+    half: a JPEG is decoded by libjpeg's DCT scaling straight to half its size (rounded up); a PNG, which has
+    no such decode, at full size, so the caller resizes what it gets."""
     path, field, data, kind = _read_checked(scene, frame, cam)
     c = scene.cameras[cam]
+    half = half and kind == "JPEG"
     # libpng and libjpeg print their own complaints on stderr; they belong in our one line instead.
     with captured_stderr() as messages:
-        img = _decode(data)
+        img = _decode(data, half)
     lines = [printable(line.strip())[:200] for line in messages.text().splitlines() if line.strip()]
     # libpng's and libjpeg's own words rather than OpenCV's "[ WARN:0@...]" around them
     complaint = next((line for line in lines if not line.startswith("[")), lines[0] if lines else "")
@@ -81,7 +93,7 @@ def load_image(scene: Scene, frame: Frame, cam: str) -> np.ndarray:
     if kind == "JPEG" and ("Corrupt JPEG data" in complaint or "Premature end" in complaint):
         # libjpeg decodes on past damaged data, filling in grey, and only warns.
         raise InputError(path, field, f"image data is corrupt ({complaint})")
-    if img.shape[:2] != (c.height, c.width):  # the header said otherwise: a decoder disagreeing with it
-        raise InputError(path, field, f"image decodes to {img.shape[1]}x{img.shape[0]}, its header and "
-                                      f"scene.json say {c.width}x{c.height}")
+    if img.shape[:2] != _decoded_size(c, half):  # the header said otherwise: a decoder disagreeing with it
+        raise InputError(path, field, f"image decodes to {img.shape[1]}x{img.shape[0]}{' at half size' if half else ''}"
+                                      f", its header and scene.json say {c.width}x{c.height}")
     return img

@@ -21,6 +21,10 @@ from runtime.scenes.scene import Camera, Frame, Scene
 
 # The V images of a frame are decoded and resized at once in this many threads (OpenCV releases the GIL).
 DECODE_THREADS = max(1, min(len(CAMERA_NAMES), os.cpu_count() or 1))
+# How a camera image is decoded: "reduced" takes libjpeg's half-size decode (DCT scaling) where half_decode
+# allows it, then resizes; "exact" always decodes at full size. Training and inference default to the same.
+DECODES = ("reduced", "exact")
+DEFAULT_DECODE = "reduced"
 _pools: dict[int, ThreadPoolExecutor] = {}  # by thread count, made on first use
 _pools_lock = threading.Lock()
 
@@ -58,26 +62,38 @@ def resize_image(image: np.ndarray, new_width: int, new_height: int) -> np.ndarr
     return cv2.resize(image, (new_width, new_height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
+def half_decode(camera: Camera, width: int, height: int, decode: str) -> bool:
+    """Whether the reduced decode applies to this camera at a model input of width x height: the image is at
+    least twice the input on both axes (the half-size decode is then still larger than the input, and the resize
+    shrinks it), and its sides are even, so that half-size pixel j covers exactly full-size pixels 2j and 2j + 1
+    and the intrinsics stay exact. A PNG has no such decode and is read whole whatever this says."""
+    if decode not in DECODES:
+        raise ValueError(f"decode must be one of {DECODES}, got {decode!r}")
+    return (decode == "reduced" and camera.width >= 2 * width and camera.height >= 2 * height
+            and camera.width % 2 == 0 and camera.height % 2 == 0)
+
+
 def model_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
     """A decoded BGR camera image -> the model's input image, RGB uint8 [height, width, 3]."""
     return cv2.cvtColor(resize_image(image, width, height), cv2.COLOR_BGR2RGB)
 
 
-def preprocess_frame(scene: Scene, frame: Frame, config: dict,
-                     threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def preprocess_frame(scene: Scene, frame: Frame, config: dict, threads: int | None = None,
+                     decode: str = DEFAULT_DECODE) -> tuple[np.ndarray, np.ndarray]:
     """-> images uint8 [V, H, W, 3] RGB at (config image_height, image_width), model_to_img float32 [V, 4, 4].
     The images are decoded in `threads` threads (default DECODE_THREADS); 1 decodes them one after another.
-    The bytes are the same either way."""
+    The bytes are the same either way. decode: one of DECODES (half_decode says where "reduced" applies)."""
     cams = camera_order(scene)
     if len(cams) != config["num_cams"]:
         raise InputError(scene.root / "scene.json", "cameras",
                          f"the model expects {config['num_cams']} cameras, the scene has {len(cams)}")
     width, height = config["image_width"], config["image_height"]
     threads = DECODE_THREADS if threads is None else threads
+    halves = [half_decode(scene.cameras[cam], width, height, decode) for cam in cams]
     if threads > 1 and len(cams) > 1:
-        images = _parallel_images(scene, frame, cams, width, height, min(threads, len(cams)))
+        images = _parallel_images(scene, frame, cams, halves, width, height, min(threads, len(cams)))
     else:
-        images = [model_image(load_image(scene, frame, cam), width, height) for cam in cams]
+        images = [model_image(load_image(scene, frame, cam, half), width, height) for cam, half in zip(cams, halves)]
     return np.stack(images), frame_projections(scene, config)  # [V, H, W, 3], [V, 4, 4]
 
 
@@ -110,7 +126,7 @@ def model_to_world(scene: Scene, frame: Frame, config: dict) -> np.ndarray:
     return np.asarray(frame.ego_to_world, dtype=np.float64) @ model_to_ego(scene, config)
 
 
-def _parallel_images(scene: Scene, frame: Frame, cams: list[str], width: int, height: int,
+def _parallel_images(scene: Scene, frame: Frame, cams: list[str], halves: list[bool], width: int, height: int,
                      threads: int) -> list[np.ndarray]:
     """load_image + model_image for every camera at once. fd 2 belongs to the process, so one stderr capture
     covers the whole batch (one per thread would cross). Any refusal, or any line on stderr meanwhile, sends the
@@ -120,20 +136,21 @@ def _parallel_images(scene: Scene, frame: Frame, cams: list[str], width: int, he
     decode = functools.partial(_decode_unchecked, scene, frame, width=width, height=height)
     with captured_stderr() as messages:
         try:
-            images = list(_decode_pool(threads).map(decode, cams))
+            images = list(_decode_pool(threads).map(decode, cams, halves))
         except InputError:
             images = None
     if images is not None and not any(img is None for img in images) and not messages.text():
         return images
-    images = [model_image(load_image(scene, frame, cam), width, height) for cam in cams]
+    images = [model_image(load_image(scene, frame, cam, half), width, height) for cam, half in zip(cams, halves)]
     if messages.text():
         sys.stderr.write(messages.text())
     return images
 
 
-def _decode_unchecked(scene: Scene, frame: Frame, cam: str, width: int, height: int) -> np.ndarray | None:
+def _decode_unchecked(scene: Scene, frame: Frame, cam: str, half: bool, width: int,
+                      height: int) -> np.ndarray | None:
     """decode_image_unchecked (the caller holds the stderr capture) + model_image; None where it gave None."""
-    img = decode_image_unchecked(scene, frame, cam)
+    img = decode_image_unchecked(scene, frame, cam, half)
     return None if img is None else model_image(img, width, height)
 
 

@@ -10,19 +10,19 @@ from concurrent.futures import Future, ThreadPoolExecutor, wait
 from runtime.core.progress import progressbar
 from runtime.scenes.scene import Frame, Scene
 from runtime.tracking.graphs import Graphs
-from runtime.tracking.preprocess import model_to_world, preprocess_frame
+from runtime.tracking.preprocess import DEFAULT_DECODE, model_to_world, preprocess_frame
 from runtime.tracking.thresholds import TrackerThresholds
 from runtime.tracking.tracker import Recorder, Tracker
 
 
 def track_scene(graphs: Graphs, scene: Scene, thresholds: TrackerThresholds = TrackerThresholds(),
                 progress: bool = True, recorder: Recorder | None = None,
-                prefetch: bool = True) -> dict[str, list[dict]]:
+                prefetch: bool = True, decode: str = DEFAULT_DECODE) -> dict[str, list[dict]]:
     """-> {frame token: [submission box dict]} for every frame of the scene, in frame order.
 
     With prefetch, the next frame's images are decoded while this frame is tracked. The results are the same
     either way, and a bad image still stops the loop at its own frame's turn, with the same error: the
-    background thread's exception is raised when the loop takes that frame."""
+    background thread's exception is raised when the loop takes that frame. decode: preprocess_frame's."""
     tracker = Tracker(graphs, thresholds, recorder=recorder)
     results = {}
     frames = scene.frames
@@ -30,7 +30,7 @@ def track_scene(graphs: Graphs, scene: Scene, thresholds: TrackerThresholds = Tr
            else contextlib.nullcontext(None))
 
     def prepare(frame: Frame):
-        return preprocess_frame(scene, frame, graphs.config)
+        return preprocess_frame(scene, frame, graphs.config, decode=decode)
 
     with bar as shown, (ThreadPoolExecutor(1, thread_name_prefix="prefetch") if prefetch
                         else contextlib.nullcontext(None)) as pool:

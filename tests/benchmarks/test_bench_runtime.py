@@ -131,3 +131,45 @@ def test_the_table_of_an_openvino_run_names_it_and_its_precision():
     assert rows["Tracker.step eager / openvino"] == "100.0 ms / 50.0 ms (openvino at 0.50 of eager)"
     assert rows["Tracker.step onnxruntime / openvino"] == "100.0 ms / 50.0 ms (2.00x; backbone 60.0 / 30.0 ms)"
     assert rows["backbone+decoder IO binding / numpy"] == rows["Tracker.step fp32 / int8"] == skipped
+
+
+def test_the_backend_columns_show_both_decodes_against_the_graphs_floor_and_an_absent_column_says_why():
+    e2e = {"wall_ms": 40.0, "graphs_ms": 30.0, "fps": 25.0}
+    r = dict(hand_made(), backends={
+        "onnxruntime fp32": {"floor_ms": 30.0, "exact": dict(e2e, fps=20.0, wall_ms=50.0), "reduced": e2e},
+        "OpenVINO bf16": "absent: this CPU has no native bf16 (AMX or AVX512-BF16)"})
+    rows = dict(report_rows(r))
+    assert rows["end to end, onnxruntime fp32"] == ("graphs alone 33.3 fps; exact 20.0 fps (0.60 of the floor); "
+                                                   "reduced 25.0 fps (0.75 of the floor)")
+    assert rows["end to end, OpenVINO bf16"] == "absent: this CPU has no native bf16 (AMX or AVX512-BF16)"
+
+
+def test_every_backend_column_runs_end_to_end_on_the_shipped_model_with_both_decodes(tmp_path):
+    import openvino
+    from bench_runtime import time_backends
+
+    from runtime.artifacts.ort_graphs import OrtGraphs
+    from runtime.artifacts.ov_graphs import cpu_has_bf16
+    from runtime.tracking.preprocess import model_to_world, preprocess_frame
+    from runtime.scenes.reader import read_scene
+    from runtime.scenes.synth import write_scene
+    from runtime.tracking.thresholds import TrackerThresholds
+
+    shipped = Path(__file__).resolve().parents[2] / "artifacts" / "tiny"
+    scene = read_scene(write_scene(tmp_path / "scenes", 0, 0, 4, 800, 450))
+    config = OrtGraphs(shipped).config
+    frames = [(f, *preprocess_frame(scene, f, config), model_to_world(scene, f, config)) for f in scene.frames]
+    out = time_backends(shipped, None, 1, scene, frames, TrackerThresholds(), tmp_path / "bench")
+    assert list(out) == ["onnxruntime fp32", "onnxruntime int8", "OpenVINO f32", "OpenVINO bf16"]
+    assert out["onnxruntime int8"] == "absent: no --int8 DIR"
+    measured = ["onnxruntime fp32", "OpenVINO f32"] + (["OpenVINO bf16"] if cpu_has_bf16(openvino.Core()) else [])
+    for column in measured:
+        for decode in ("exact", "reduced"):
+            e = out[column][decode]
+            assert e["decode"] == decode and e["fps"] > 0 and e["wall_ms"] > 0
+        assert out[column]["floor_ms"] > 0
+    if "OpenVINO bf16" in measured:
+        assert out["OpenVINO bf16"]["precision"]["backbone"] == "bf16"
+        assert out["OpenVINO f32"]["precision"]["backbone"] == "f32"
+    else:
+        assert out["OpenVINO bf16"].startswith("absent: this CPU has no native bf16")
