@@ -14,7 +14,7 @@ from runtime.scenes.nuscenes_names import TRACKING_CLASSES
 from runtime.scenes.reader import read_scene
 from runtime.scenes.scene import Box, Scene
 from runtime.tracking.model_config import BOX_CODE_SIZE, ModelConfig
-from runtime.tracking.preprocess import frame_projections, model_to_world, preprocess_frame
+from runtime.tracking.preprocess import DEFAULT_DECODE, frame_projections, model_to_world, preprocess_frame
 
 
 @dataclass(frozen=True)
@@ -85,13 +85,15 @@ def load_training_scenes(data: str | Path) -> list[Scene]:
 class ClipDataset:
     """Every window of clip_len consecutive frames of every scene (stride 1); item i -> [ClipFrame] * clip_len."""
 
-    def __init__(self, scenes: list[Scene], config: ModelConfig, clip_len: int = 3):
-        """skip_images (set later, e.g. by the feature cache): frame index -> True when its images need no decode."""
+    def __init__(self, scenes: list[Scene], config: ModelConfig, clip_len: int = 3, decode: str = DEFAULT_DECODE):
+        """skip_images (set later, e.g. by the feature cache): frame index -> True when its images need no decode.
+        decode: preprocess_frame's, so that training sees the pixels inference will."""
         assert clip_len >= 1
         self.scenes = scenes
         self.config = config
         self.config_dict = config.to_dict()
         self.clip_len = clip_len
+        self.decode = decode
         self.clips = [(si, start) for si, s in enumerate(scenes) for start in range(len(s.frames) - clip_len + 1)]
         self.offsets = np.cumsum([0] + [len(s.frames) for s in scenes])[:-1].tolist()  # first frame of each scene
         self.frame_keys = [(s.name, f.token) for s in scenes for f in s.frames]  # every frame, in index order
@@ -109,10 +111,18 @@ class ClipDataset:
         if self.skip_images is not None and index >= 0 and self.skip_images(index):
             images, ego_to_img = None, frame_projections(scene, self.config_dict)
         else:
-            images, ego_to_img = preprocess_frame(scene, fr, self.config_dict)
+            images, ego_to_img = preprocess_frame(scene, fr, self.config_dict, decode=self.decode)
         pose = model_to_world(scene, fr, self.config_dict)  # the model frame: the ego's or the LiDAR's
         targets = frame_targets(scene.annotations.get(fr.token, []), pose, self.config.pc_range)
         return ClipFrame(images, ego_to_img, pose, int(fr.timestamp_us), targets, index)
+
+    def clip_classes(self) -> list[frozenset[int]]:
+        """The classes (TRACKING_CLASSES indices) among the targets of each clip's frames, clip by clip: what
+        class-balanced sampling groups the clips by. Reads annotations and poses only, no image."""
+        frame_labels = [[frozenset(frame_targets(s.annotations.get(fr.token, []), model_to_world(s, fr, self.config_dict),
+                                                 self.config.pc_range).labels.tolist()) for fr in s.frames]
+                        for s in self.scenes]
+        return [frozenset().union(*frame_labels[si][start:start + self.clip_len]) for si, start in self.clips]
 
     def __getitem__(self, i: int) -> list[ClipFrame]:
         si, start = self.clips[i]

@@ -42,11 +42,15 @@ DONE_FILE = "done.bin"
 DAMAGED = "the cache is damaged; use a new --feature-cache directory"
 
 
-def backbone_fingerprint(model, frames: list[tuple[str, str]], dtype: str) -> str:
+def backbone_fingerprint(model, frames: list[tuple[str, str]], dtype: str, decode: str = "exact") -> str:
     """sha256 over the backbone, FPN and normaliser tensors (BatchNorm statistics included), the config, the
-    cached dtype and the (scene, frame token) list: what the cached features depend on."""
+    cached dtype, the (scene, frame token) list and, unless "exact" (what caches made before the choice existed
+    hold), the image decode: what the cached features depend on."""
     h = hashlib.sha256()
-    h.update(json.dumps({"config": model.config.to_dict(), "dtype": dtype, "frames": frames}).encode())
+    what = {"config": model.config.to_dict(), "dtype": dtype, "frames": frames}
+    if decode != "exact":
+        what["decode"] = decode
+    h.update(json.dumps(what).encode())
     for group in FEATURE_GROUPS:
         for name, t in getattr(model, group).state_dict().items():
             h.update(f"{group}.{name}".encode())
@@ -60,13 +64,13 @@ class FeatureCache:
     writes nothing. `writable` says whether this run has mapped the files for writing (it has computed a frame)."""
 
     def __init__(self, root: str | Path, model, frames: list[tuple[str, str]], *, dtype: str = "bfloat16",
-                 autocast: bool = True):
+                 autocast: bool = True, decode: str = "exact"):
         self.root = Path(root)
         self.model = model
         self.dtype = DTYPES[dtype]
         self.autocast = autocast
         self.shapes = feature_shapes(model)
-        fingerprint = backbone_fingerprint(model, frames, dtype)
+        fingerprint = backbone_fingerprint(model, frames, dtype, decode)
         info = {"format": CACHE_FORMAT, "fingerprint": fingerprint, "dtype": dtype,
                 "autocast": "bfloat16" if autocast else "float32", "frames": len(frames),
                 "shapes": [list(s) for s in self.shapes]}
@@ -176,7 +180,8 @@ def check_info(path: Path, found, info: dict) -> None:
                                            f"{'--bf16' if found['autocast'] == 'bfloat16' else '--no-bf16'}"
                                            " or use a new --feature-cache directory")
     if found.get("fingerprint") != info["fingerprint"]:
-        raise InputError(path, "fingerprint", "the cache was made for another backbone, config or set of frames; "
+        raise InputError(path, "fingerprint", "the cache was made for another backbone, config, set of frames or "
+                                              "image decode (--decode); "
                                               "use a new --feature-cache directory")
     for key in info:
         if key not in found:

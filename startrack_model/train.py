@@ -9,7 +9,6 @@ import math
 import os
 import time
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import click
@@ -32,6 +31,7 @@ from startrack_model.feature_cache import FeatureCache
 from startrack_model.losses import LossWeights, layer_losses
 from startrack_model.matcher import HungarianMatcher, assign_targets
 from startrack_model.model import StarTrack
+from startrack_model.sampling import SAMPLINGS, ClipSampler
 from startrack_model.train_state import Range, check_options, check_train_keys, check_train_state
 
 # --freeze groups: the paper keeps backbone + FPN fixed when adding the LMM; freezing lmm and track_embedding
@@ -70,6 +70,11 @@ class TrainOptions:
     feature_cache: str | None = None
     # Clips a step and process: their backbone runs as one batch, their losses are averaged.
     batch: int = 1
+    # How camera images are decoded (runtime.tracking.preprocess.DECODES): as inference will decode them. A run
+    # saved before the option existed decoded "exact"; from_dict reads it so.
+    decode: str = "reduced"
+    # Which clip a sample takes (startrack_model.sampling.SAMPLINGS): "uniform", or "cbgs" (class-balanced).
+    sampling: str = "uniform"
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -78,7 +83,7 @@ class TrainOptions:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainOptions":
-        return cls(**dict(d, freeze=tuple(d.get("freeze", ()))))
+        return cls(**dict({"decode": "exact", **d}, freeze=tuple(d.get("freeze", ()))))
 
     @property
     def warmup(self) -> int:
@@ -303,18 +308,6 @@ class ClipLoss(nn.Module):
                            boxes[rows, 8:10].astype(np.float32), instances)
 
 
-@lru_cache(maxsize=4)
-def _epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
-    return np.random.default_rng([seed, epoch]).permutation(n)
-
-
-def clip_index(step: int, *, rank: int, world: int, num_clips: int, seed: int) -> int:
-    """The clip a process trains on at sample `step` (step x batch + b with --batch): a seeded permutation per
-    epoch, the processes interleaved. A pure function of the step, so resuming needs no sampler state."""
-    epoch, pos = divmod(step * world + rank, num_clips)
-    return int(_epoch_order(seed, epoch, num_clips)[pos])
-
-
 def set_frozen(model: StarTrack, freeze: tuple[str, ...]) -> list[nn.Parameter]:
     """requires_grad off for the frozen groups -> the trainable parameters."""
     for group in freeze:
@@ -378,6 +371,10 @@ def _saved_options(out: str | Path, raw) -> TrainOptions:
         if group not in FREEZE_GROUPS:
             raise InputError(out, f"train.options.freeze[{i}]",
                              f"unknown group {group!r:.40}, expected {sorted(FREEZE_GROUPS)}")
+    for name, choices in (("decode", ("reduced", "exact")), ("sampling", SAMPLINGS)):
+        if name in raw and raw[name] not in choices:
+            raise InputError(out, f"train.options.{name}", f"unknown {name} {raw[name]!r:.40}, expected one of "
+                                                           f"{list(choices)}")
     if raw.get("feature_cache") is not None:
         try:
             check_path_text(raw["feature_cache"], "train.options.feature_cache")
@@ -457,7 +454,8 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
     if options.feature_cache is not None and "backbone" not in options.freeze:
         raise InputError("<command line>", "--feature-cache", "needs --freeze backbone (cached features are fixed)")
     cfg = model.config
-    dataset = ClipDataset(scenes, cfg, options.clip_len)
+    dataset = ClipDataset(scenes, cfg, options.clip_len, decode=options.decode)
+    sampler = _sampler(dataset, options, data)
     saved_bf16 = state["options"].get("bf16") if state is not None else None
     dist = setup_distributed(device)
     try:
@@ -476,7 +474,8 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
         cache = None
         if options.feature_cache is not None:
             set_train_mode(model, options.freeze)  # the cache computes what the frozen, eval-mode backbone does
-            cache = FeatureCache(options.feature_cache, model, dataset.frame_keys, autocast=options.bf16)
+            cache = FeatureCache(options.feature_cache, model, dataset.frame_keys, autocast=options.bf16,
+                                 decode=options.decode)
             dataset.skip_images = cache.has
         params = set_frozen(model, options.freeze) + (list(aux_head.parameters()) if aux_head is not None else [])
         optimizer = torch.optim.AdamW(params, lr=options.lr, weight_decay=options.weight_decay)
@@ -508,8 +507,8 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
         if progress and dist.main:  # said once everything is set up, so a refusal stays the only line
             click.echo(precision, err=True)
         deadline = None if time_budget is None else time.monotonic() + time_budget
-        step, losses = _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data,
-                             progress, deadline)
+        step, losses = _loop(runner, clip_loss, dataset, sampler, optimizer, scheduler, rng, dist, out, options, start,
+                             data, progress, deadline)
         return TrainResult(step, losses)
     finally:
         if torch.distributed.is_initialized():
@@ -527,7 +526,18 @@ def _resolve_bf16(options: TrainOptions, saved: bool | None, device: torch.devic
     return options, f"train: bfloat16 autocast {'on' if options.bf16 else 'off'} ({why}){changed}"
 
 
-def _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, options, start, data, progress,
+def _sampler(dataset: ClipDataset, options: TrainOptions, data) -> ClipSampler:
+    """The run's ClipSampler; cbgs over a dataset with no target at all is refused naming --data."""
+    if options.sampling != "cbgs":
+        return ClipSampler(options.sampling, len(dataset), options.seed)
+    classes = dataset.clip_classes()
+    if not any(classes):
+        raise InputError(data, "--data", "--sampling cbgs: no clip holds a target to "
+                                                                  "balance by (no visible box inside pc_range)")
+    return ClipSampler("cbgs", len(dataset), options.seed, classes)
+
+
+def _loop(runner, clip_loss, dataset, sampler, optimizer, scheduler, rng, dist, out, options, start, data, progress,
           deadline=None) -> tuple[int, list[float]]:
     """-> (the steps done in total, this run's losses)."""
     model = clip_loss.model
@@ -536,8 +546,8 @@ def _loop(runner, clip_loss, dataset, optimizer, scheduler, rng, dist, out, opti
            if progress and dist.main else contextlib.nullcontext(None))
     with bar as shown:
         for step in range(start, options.steps):
-            clips = [dataset[clip_index(step * options.batch + b, rank=dist.rank, world=dist.world,
-                                        num_clips=len(dataset), seed=options.seed)] for b in range(options.batch)]
+            clips = [dataset[sampler(step * options.batch + b, rank=dist.rank, world=dist.world)]
+                     for b in range(options.batch)]
             optimizer.zero_grad(set_to_none=True)
             loss, stats = runner(clips, rng)
             loss.backward()

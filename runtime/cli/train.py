@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import click
 
-from runtime.cli.options import PATH, check_score_options, user_errors
+from runtime.cli.options import PATH, check_score_options, decode_option, user_errors
 from runtime.core.atomic_io import check_output
 from runtime.core.errors import InputError
 from runtime.tracking.model_config import preset
@@ -57,6 +57,11 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
               help="Where to train [default: the GPU if torch sees one, else the CPU].")
 @click.option("--time-budget", default=None, type=float,
               help="Seconds: end (saved, resumable) after the first step that ends past it.")
+@decode_option
+@click.option("--sampling", type=click.Choice(["uniform", "cbgs"]), default="uniform", show_default=True,
+              help="Which clips the steps take: uniform (each clip once an epoch), or cbgs (class-balanced grouping "
+                   "and sampling, as DETR3D and MUTR3D train on nuScenes: each class's clips drawn equally often, "
+                   "so clips of rare classes more often than uniform).")
 @click.option("--pretrain-lmm", is_flag=True,
               help="Instead of training: fit only the LMM of --init to its tracker's next-frame queries (paper IV-A).")
 @user_errors
@@ -65,7 +70,7 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
           freeze: tuple[str, ...],
           save_every: int, aux_weight: float, snapshot_every: int, dn_queries: int, track_drop: float,
           feature_cache: str | None, birth: float, keep: float, batch: int, device: str | None,
-          time_budget: float | None, pretrain_lmm: bool):
+          time_budget: float | None, decode: str, sampling: str, pretrain_lmm: bool):
     """Train a STAR-Track checkpoint (MUTR3D clip training), or pretrain its latent motion model."""
     lr = lr if lr is not None else (1e-3 if pretrain_lmm else 2e-4)
     checks = [("--steps", steps >= 1, f"must be >= 1, got {steps}"),
@@ -102,7 +107,7 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
         from startrack_model.lmm_pretrain import pretrain_lmm as run_pretrain
 
         before, after, pairs = run_pretrain(data=data, init=init_ckpt, out=out, steps=steps, lr=lr, seed=seed,
-                                            thresholds=TrackerThresholds(birth=birth, keep=keep))
+                                            thresholds=TrackerThresholds(birth=birth, keep=keep), decode=decode)
         click.echo(f"wrote {out}: LMM fitted on {pairs} pairs, MSE {before:.4g} -> {after:.4g}")
         return
     from startrack_model.train import TrainOptions
@@ -112,7 +117,8 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
         cfg = preset("tiny")
     options = TrainOptions(steps=steps, lr=lr, clip_len=clip_len, seed=seed, bf16=bf16, save_every=save_every,
                            freeze=tuple(freeze), aux_weight=aux_weight, snapshot_every=snapshot_every,
-                           dn_queries=dn_queries, p_drop=track_drop, feature_cache=feature_cache, batch=batch)
+                           dn_queries=dn_queries, p_drop=track_drop, feature_cache=feature_cache, batch=batch,
+                           decode=decode, sampling=sampling)
     result = run_train(data=data, out=out, options=options, config=cfg, init=init_ckpt, resume=resume,
                        device=device, time_budget=time_budget)
     if result.losses:

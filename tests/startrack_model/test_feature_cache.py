@@ -87,6 +87,9 @@ def test_a_cache_of_another_backbone_or_without_a_frozen_backbone_is_refused(dat
     assert str(e.value).startswith(f"{tmp_path / 'cache' / INFO_FILE}: fingerprint:")
     with pytest.raises(InputError, match="fingerprint"):
         FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys[:2])  # other frames
+    with pytest.raises(InputError, match="fingerprint: .*image decode"):
+        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="reduced")  # another decode
+    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="exact")  # what it was made with
     init = tmp_path / "init.pt"
     save_checkpoint(init, frozen_model(), CFG)
     r = CliRunner().invoke(main, ["train", "--data", str(data), "--init", str(init), "--out", str(tmp_path / "o.pt"),

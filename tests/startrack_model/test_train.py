@@ -30,7 +30,8 @@ from startrack_model.eager_graphs import EagerGraphs
 from startrack_model.lmm_pretrain import GraphsWithoutLmm, collect_pairs, fit_lmm
 from startrack_model.losses import LossWeights
 from startrack_model.matcher import HungarianMatcher, assign_targets
-from startrack_model.train import ClipLoss, TrainOptions, TrainTracks, clip_index, train
+from startrack_model.sampling import clip_index
+from startrack_model.train import ClipLoss, TrainOptions, TrainTracks, train
 
 SIX_CAMS = dataclasses.replace(SMALL, name="unit6", num_cams=6, image_width=112)  # the synth rig has six cameras
 
@@ -441,8 +442,9 @@ def test_a_batch_of_two_clips_is_the_mean_of_the_two_alone(tmp_path):
 
 def test_batch_b_trains_on_samples_step_times_b_to_step_times_b_plus_b(data, tmp_path, monkeypatch):
     seen = []
-    real = train_module.clip_index
-    monkeypatch.setattr(train_module, "clip_index", lambda step, **kw: seen.append(step) or real(step, **kw))
+    real = train_module.ClipSampler.__call__
+    monkeypatch.setattr(train_module.ClipSampler, "__call__",
+                        lambda self, step, **kw: seen.append(step) or real(self, step, **kw))
     result = train(data=data, out=tmp_path / "b3.pt", config=SIX_CAMS, progress=False,
                    options=TrainOptions(steps=2, seed=0, bf16=False, batch=3))
     assert result.step == 2 and seen == [0, 1, 2, 3, 4, 5]
