@@ -37,14 +37,17 @@ class Tolerance:
         return max_abs <= self.atol + self.rtol * scale
 
 
-# Per output defaults, from fp32 measurements (eager fp32 itself is ~3e-4 from float64 in the decoder query).
+# Per output defaults, from fp32 measurements. The decoder's are twice how far eager fp32 itself is from the same
+# decoder in float64 on identical inputs, over the 40 frames of held-out scene synth-s2000-000 with the shipped
+# model: query 2.36e-3, logits 1.26e-3, boxes 1.76e-3 (the model shipped before it: 1.33e-3, 4.3e-4, 8.7e-4).
+# Two fp32 implementations each that far from the truth can be twice as far from each other.
 # The backbone is judged relative to its largest activation: its magnitudes depend on the weights.
 DEFAULT_TOLERANCES = {
     ("backbone", "feat*"): Tolerance(atol=0.0, rtol=1e-4),
-    ("decoder", "query"): Tolerance(atol=2e-3, rtol=0.0),
+    ("decoder", "query"): Tolerance(atol=5e-3, rtol=0.0),
     ("decoder", "ref"): Tolerance(atol=1e-4, rtol=0.0),
-    ("decoder", "logits"): Tolerance(atol=2e-3, rtol=0.0),
-    ("decoder", "boxes"): Tolerance(atol=2e-3, rtol=1e-5),
+    ("decoder", "logits"): Tolerance(atol=5e-3, rtol=0.0),
+    ("decoder", "boxes"): Tolerance(atol=5e-3, rtol=1e-5),
     ("lmm", "moved_query"): Tolerance(atol=1e-4, rtol=1e-5),
     ("track_embedding", "embedded_query"): Tolerance(atol=1e-4, rtol=1e-5),
 }

@@ -41,9 +41,9 @@ Measures: max_abs = max|onnx - eager|, max_rel = max_abs / max|eager| (relative 
 largest eager magnitude of that output). An output passes when
 max_abs <= atol + rtol * max|eager|. Defaults (atol, rtol) per output:
   backbone feat*                   (0, 1e-4)
-  decoder query, logits            (2e-3, 0)
+  decoder query, logits            (5e-3, 0)
   decoder ref                      (1e-4, 0)
-  decoder boxes                    (2e-3, 1e-5)
+  decoder boxes                    (5e-3, 1e-5)
   lmm moved_query                  (1e-4, 1e-5)
   track_embedding embedded_query   (1e-4, 1e-5)
 --atol / --rtol replace that value for every output. Emitted tracks must have the

@@ -206,7 +206,9 @@ def test_train_refuses_nan_features_of_a_frame_marked_done_before_writing_a_chec
     patch(root / "level0.bin", 6, NAN_BF16)
     init, out = tmp_path / "init.pt", tmp_path / "out.pt"
     save_checkpoint(init, model, SIX_CAMS)
-    options = TrainOptions(steps=1, seed=0, bf16=False, freeze=("backbone",), clip_len=3, feature_cache=str(root))
+    # decode "exact": the decode the pristine cache was made with (FeatureCache's default)
+    options = TrainOptions(steps=1, seed=0, bf16=False, freeze=("backbone",), clip_len=3, feature_cache=str(root),
+                           decode="exact")
     before = snapshot(root)
     with pytest.raises(InputError) as e:
         train(data=scenes, out=out, init=str(init), options=options, progress=False)
