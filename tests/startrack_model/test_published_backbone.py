@@ -335,9 +335,10 @@ def test_tiny_checkpoint_loads_strictly_and_its_features_are_bit_identical():
         want = reference_tiny_features(state, images)
     assert [tuple(f.shape) for f in got] == [(6, 128, 24, 44), (6, 128, 12, 22), (6, 128, 6, 11)]
     assert all(torch.equal(g, w) for g, w in zip(got, want))
-    # Fingerprint measured with the code before the published-backbone options (float64 sums of |f|).
+    # Fingerprint of the shipped weights' features (float64 sums of |f|), measured when they shipped, by code that
+    # gave the model shipped before them the fingerprint of the code before the published-backbone options.
     abs_sums = [f.double().abs().sum().item() for f in got]
-    assert np.allclose(abs_sums, [1598841.5094642958, 304623.83785801876, 60061.332116369565], rtol=1e-5, atol=0)
+    assert np.allclose(abs_sums, [1257794.0428679, 300470.48108127364, 53067.604367236985], rtol=1e-5, atol=0)
 
 
 # ---- export --------------------------------------------------------------------------------------------------
