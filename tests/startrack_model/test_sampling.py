@@ -2,11 +2,10 @@
 class groups, whose draws per epoch are known exactly; then clip_classes on a hand-built scene and the command."""
 
 import re
-import subprocess
-import sys
 
 import pytest
 import torch
+from artifact_builders import cli
 from small_model_setup import SMALL
 from test_clip_dataset import write_scene
 
@@ -69,15 +68,10 @@ def test_clip_classes_are_the_classes_of_the_visible_in_range_targets_of_each_wi
     assert ds.clip_classes() == [frozenset({0, 5}), frozenset({0, 5})]
 
 
-def startrack(*args):
-    return subprocess.run([sys.executable, "-m", "runtime", *map(str, args)], capture_output=True, text=True,
-                          timeout=300)
-
-
 def test_train_records_its_sampling_and_decode_and_refuses_cbgs_without_targets(tmp_path):
     data = write_synth_scene(tmp_path / "data", 5, 0, 2, 352, 192)
     out = tmp_path / "cbgs.pt"
-    r = startrack("train", "--data", data, "--config", "tiny", "--out", out, "--steps", "1", "--clip-len", "1",
+    r = cli("train", "--data", data, "--config", "tiny", "--out", out, "--steps", "1", "--clip-len", "1",
                   "--sampling", "cbgs", "--decode", "exact", "--no-bf16", "--threads", "1")
     assert r.returncode == 0, r.stderr
     options = torch.load(out, weights_only=True)["train"]["options"]
@@ -85,7 +79,7 @@ def test_train_records_its_sampling_and_decode_and_refuses_cbgs_without_targets(
 
     ann = data / "annotations.json"
     ann.write_text(re.sub(r'"num_pts": *\d+', '"num_pts": 0', ann.read_text()))  # nothing a camera sees
-    r = startrack("train", "--data", data, "--config", "tiny", "--out", tmp_path / "none.pt", "--steps", "1",
+    r = cli("train", "--data", data, "--config", "tiny", "--out", tmp_path / "none.pt", "--steps", "1",
                   "--clip-len", "1", "--sampling", "cbgs", "--no-bf16")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert f"{data}: --data: --sampling cbgs: no clip holds a target" in r.stderr

@@ -123,3 +123,37 @@ def test_merge_refuses_parts_whose_meta_differ(tmp_path):
     assert not (tmp_path / "m.json").exists()
     write_submission(tmp_path / "c.json", {"t3": []})
     assert startrack("merge", tmp_path / "a.json", tmp_path / "c.json", "--out", tmp_path / "m.json").returncode == 0
+
+
+# --decode: reduced by default, exact on request, the same in one process or a pool
+
+@pytest.fixture(scope="module")
+def large_split(tmp_path_factory):
+    """Scenes at exactly twice the model input (704x384), where the reduced and the exact decode differ."""
+    root = tmp_path_factory.mktemp("large_split")
+    for i in range(2):
+        write_scene(root, 5, i, 2, 704, 384)
+    return root
+
+
+def infer_digest(split, out, *extra):
+    r = startrack("infer", "--onnx", SHIPPED, "--scenes", split, "--out", out, *LOW, *extra)
+    assert r.returncode == 0, r.stderr
+    return digest(out)
+
+
+def test_reduced_decode_is_the_default_exact_differs_and_a_pool_decodes_as_one_process(large_split, tmp_path):
+    default = infer_digest(large_split, tmp_path / "default.json")
+    assert infer_digest(large_split, tmp_path / "reduced.json", "--decode", "reduced") == default
+    exact = infer_digest(large_split, tmp_path / "exact.json", "--decode", "exact")
+    assert exact != default
+    pool = infer_digest(large_split, tmp_path / "exact2.json", "--decode", "exact", "--jobs", "2", "--threads", "1")
+    assert pool == exact
+    boxes = json.loads((tmp_path / "exact.json").read_text())["results"]
+    assert len(boxes) == 4 and all(boxes.values())
+
+
+def test_an_unknown_decode_is_refused_with_exit_2(large_split, tmp_path):
+    r = startrack("infer", "--onnx", SHIPPED, "--scenes", large_split, "--out", tmp_path / "x.json", "--decode", "fast")
+    assert r.returncode == 2 and "'fast' is not one of 'reduced', 'exact'" in r.stderr
+    assert not (tmp_path / "x.json").exists()
