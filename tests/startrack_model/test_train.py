@@ -22,9 +22,10 @@ from runtime.tracking.thresholds import TrackerThresholds
 from runtime.tracking.track_table import TrackTable
 from runtime.tracking.tracker import Tracker
 from startrack_model import train as train_module
+from startrack_model.aux_head import DenseAuxHead
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
-from startrack_model.clip_dataset import ClipDataset, ClipFrame, FrameTargets
+from startrack_model.clip_dataset import ClipDataset, ClipFrame, FrameTargets, load_training_scenes
 from startrack_model.decoder import DecoderLayers
 from startrack_model.eager_graphs import EagerGraphs
 from startrack_model.lmm_pretrain import GraphsWithoutLmm, collect_pairs, fit_lmm
@@ -449,6 +450,72 @@ def test_batch_b_trains_on_samples_step_times_b_to_step_times_b_plus_b(data, tmp
                    options=TrainOptions(steps=2, seed=0, bf16=False, batch=3))
     assert result.step == 2 and seen == [0, 1, 2, 3, 4, 5]
     assert read_checkpoint(tmp_path / "b3.pt")["train"]["options"]["batch"] == 3
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_batch_1_is_bit_equal_to_the_one_clip_recipe_it_replaced(tmp_path, bf16):
+    """`train --batch 1` against the loop from before --batch, written out here: one clip a step in the seeded
+    order, its frames one after another through features() and frame_loss() (the old loop body, moved), the loss
+    the sum over frames / frames, AdamW, gradient clipping, the warm-up/cosine schedule. 3 steps of 3-frame clips
+    with denoising, the aux head, track drop and false positives: weights, aux head and optimiser state bit for
+    bit, in float32 and in bfloat16."""
+    root = tmp_path / "scenes"
+    for i in range(2):
+        write_scene(root, 3, 10 + i, 4, 112, 64)  # 2 scenes x 2 clips: the order matters
+    init = tmp_path / "init.pt"
+    torch.manual_seed(3)
+    model = build_model(SIX_CAMS)
+    randomize(model)  # a non-identity LMM and track embedding: carried tracks reach them
+    save_checkpoint(init, model, SIX_CAMS)
+    r = CliRunner().invoke(main, ["train", "--data", str(root), "--init", str(init), "--out", str(tmp_path / "b1.pt"),
+                                  "--steps", "3", "--batch", "1", "--seed", "5", "--aux-weight", "1",
+                                  "--dn-queries", "20", "--track-drop", "0.3", "--bf16" if bf16 else "--no-bf16",
+                                  "--decode", "exact", "--threads", "1"])
+    assert r.exit_code == 0, r.output
+    saved = read_checkpoint(tmp_path / "b1.pt")
+    options = TrainOptions.from_dict(saved["train"]["options"])
+    assert (options.batch, options.steps, options.p_drop, options.bf16) == (1, 3, 0.3, bf16)
+
+    model, _, _ = load_checkpoint(init)
+    torch.manual_seed(options.seed + 1)
+    head = DenseAuxHead(in_channels=SIX_CAMS.embed_dims, num_classes=SIX_CAMS.num_classes)
+    dataset = ClipDataset(load_training_scenes(root), SIX_CAMS, options.clip_len, decode="exact")
+    assert len(dataset) == 4
+    loss_fn = ClipLoss(model, matcher=HungarianMatcher(), weights=LossWeights(), p_drop=options.p_drop,
+                       p_fp=options.p_fp, bf16=bf16, aux_head=head, aux_weight=1.0, dn_queries=20)
+    optimizer = torch.optim.AdamW(list(model.parameters()) + list(head.parameters()), lr=options.lr,
+                                  weight_decay=options.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: train_module.lr_factor(
+        s, steps=3, warmup=options.warmup, min_ratio=options.min_lr_ratio))
+    rng = np.random.default_rng([options.seed, 0])
+    torch.manual_seed(options.seed)
+    model.train()
+    cpu = torch.device("cpu")
+    for step in range(3):
+        clip = dataset[clip_index(step, rank=0, world=1, num_clips=4, seed=options.seed)]
+        optimizer.zero_grad(set_to_none=True)
+        run = train_module._ClipRun(TrainTracks.empty(SIX_CAMS.embed_dims, cpu))
+        for k in range(len(clip)):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                feats = loss_fn.features(clip[k], cpu)
+            loss_fn.frame_loss(run, clip, k, feats, rng, cpu)
+        (run.total / len(clip)).backward()
+        torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), options.grad_clip)
+        optimizer.step()
+        scheduler.step()
+
+    trained, _, _ = load_checkpoint(tmp_path / "b1.pt")
+    for name, value in model.state_dict().items():
+        assert torch.equal(trained.state_dict()[name], value), name
+    for name, value in head.state_dict().items():
+        assert torch.equal(saved["train"]["aux_head"][name], value), name
+    ours = optimizer.state_dict()["state"]
+    theirs = saved["train"]["optimizer"]["state"]
+    assert ours.keys() == theirs.keys() and len(ours) == len(list(model.parameters())) + len(list(head.parameters()))
+    for i in ours:
+        for key in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(ours[i][key], theirs[i][key]), (i, key)
+    assert saved["train"]["numpy_rng"][0] == rng.bit_generator.state  # the same draws, in the same order
 
 
 def test_a_time_budget_ends_after_the_step_that_passes_it_saved_and_resumable(data, tmp_path):
