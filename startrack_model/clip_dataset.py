@@ -14,7 +14,8 @@ from runtime.scenes.nuscenes_names import TRACKING_CLASSES
 from runtime.scenes.reader import read_scene
 from runtime.scenes.scene import Box, Scene
 from runtime.tracking.model_config import BOX_CODE_SIZE, ModelConfig
-from runtime.tracking.preprocess import DEFAULT_DECODE, frame_projections, model_to_world, preprocess_frame
+from runtime.tracking.preprocess import (DEFAULT_DECODE, check_camera_count, frame_projections, model_to_world,
+                                         preprocess_frame)
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,8 @@ class ClipDataset:
         """skip_images (set later, e.g. by the feature cache): frame index -> True when its images need no decode.
         decode: preprocess_frame's, so that training sees the pixels inference will."""
         assert clip_len >= 1
+        for scene in scenes:  # refused here, before a model is built or a line printed
+            check_camera_count(scene, config.num_cams)
         self.scenes = scenes
         self.config = config
         self.config_dict = config.to_dict()

@@ -78,15 +78,20 @@ def model_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
     return cv2.cvtColor(resize_image(image, width, height), cv2.COLOR_BGR2RGB)
 
 
+def check_camera_count(scene: Scene, num_cams: int) -> None:
+    """The scene must have the model's camera count; else one InputError naming scene.json and its cameras."""
+    if len(scene.cameras) != num_cams:
+        raise InputError(scene.root / "scene.json", "cameras",
+                         f"the model expects {num_cams} cameras, the scene has {len(scene.cameras)}")
+
+
 def preprocess_frame(scene: Scene, frame: Frame, config: dict, threads: int | None = None,
                      decode: str = DEFAULT_DECODE) -> tuple[np.ndarray, np.ndarray]:
     """-> images uint8 [V, H, W, 3] RGB at (config image_height, image_width), model_to_img float32 [V, 4, 4].
     The images are decoded in `threads` threads (default DECODE_THREADS); 1 decodes them one after another.
     The bytes are the same either way. decode: one of DECODES (half_decode says where "reduced" applies)."""
     cams = camera_order(scene)
-    if len(cams) != config["num_cams"]:
-        raise InputError(scene.root / "scene.json", "cameras",
-                         f"the model expects {config['num_cams']} cameras, the scene has {len(cams)}")
+    check_camera_count(scene, config["num_cams"])
     width, height = config["image_width"], config["image_height"]
     threads = DECODE_THREADS if threads is None else threads
     halves = [half_decode(scene.cameras[cam], width, height, decode) for cam in cams]

@@ -304,6 +304,18 @@ def test_command_trains_resumes_and_refuses_bad_input(data, tmp_path):
     assert not (tmp_path / "x.pt").exists()
 
 
+def test_a_scene_with_another_camera_count_is_one_line_before_any_step(data, tmp_path):
+    """The 6-camera scene against a 2-camera model: refused when the clips are built, before the precision line."""
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "two_cams.pt", build_model(SMALL), SMALL)
+    r = CliRunner().invoke(main, ["train", "--data", str(data), "--init", str(tmp_path / "two_cams.pt"), "--out",
+                                  str(tmp_path / "x.pt"), "--steps", "1", "--threads", "1"])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert r.stderr == (f"error: {data / 'synth-s3-000' / 'scene.json'}: cameras: the model expects 2 cameras, "
+                        "the scene has 6\n")
+    assert not (tmp_path / "x.pt").exists()
+
+
 def test_native_bf16_needs_amx_or_avx512_bf16_on_a_cpu(monkeypatch):
     cpu = torch.device("cpu")
     for amx, avx512_bf16, expected in ((True, False, (True, "the CPU has AMX")),
