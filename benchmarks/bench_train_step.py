@@ -38,7 +38,7 @@ def time_steps(ckpt: str, dataset: ClipDataset, clips: list[int], freeze: tuple,
     set_train_mode(model, freeze)
     cache = None
     if cache_dir is not None:
-        cache = FeatureCache(cache_dir, model, dataset.frame_keys, autocast=bf16)
+        cache = FeatureCache(cache_dir, model, dataset.frame_keys, decode=dataset.decode, autocast=bf16)
         dataset.skip_images = cache.has
     opt = torch.optim.AdamW(params, lr=1e-5)
     loss_fn = ClipLoss(model, matcher=HungarianMatcher(), weights=LossWeights(), p_drop=0.1, p_fp=0.3, bf16=bf16,

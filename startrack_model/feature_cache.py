@@ -61,10 +61,12 @@ def backbone_fingerprint(model, frames: list[tuple[str, str]], dtype: str, decod
 class FeatureCache:
     """features(index, images) -> the L feature maps [V, C, h_l, w_l] (dtype) of frame `index` of `frames`.
     Opening an existing cache that does not match this run, or whose files are damaged, raises InputError and
-    writes nothing. `writable` says whether this run has mapped the files for writing (it has computed a frame)."""
+    writes nothing. `writable` says whether this run has mapped the files for writing (it has computed a frame).
+    decode: how the frames' images are decoded (the ClipDataset's), part of the fingerprint; no default, since a
+    cache made before the option existed holds "exact" decodes and training defaults to "reduced"."""
 
-    def __init__(self, root: str | Path, model, frames: list[tuple[str, str]], *, dtype: str = "bfloat16",
-                 autocast: bool = True, decode: str = "exact"):
+    def __init__(self, root: str | Path, model, frames: list[tuple[str, str]], *, decode: str,
+                 dtype: str = "bfloat16", autocast: bool = True):
         self.root = Path(root)
         self.model = model
         self.dtype = DTYPES[dtype]

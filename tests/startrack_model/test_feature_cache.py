@@ -43,7 +43,7 @@ def test_a_step_from_the_cache_gives_the_loss_of_a_live_step_on_bfloat16_rounded
                                                                                           monkeypatch):
     model = frozen_model()
     dataset = ClipDataset([read_scene(next(data.iterdir()))], CFG, 3)
-    cache = FeatureCache(tmp_path / "cache", model, dataset.frame_keys, autocast=False)
+    cache = FeatureCache(tmp_path / "cache", model, dataset.frame_keys, decode=dataset.decode, autocast=False)
     with torch.no_grad():
         filled, _ = clip_loss(model, False, cache).forward([dataset[0]], np.random.default_rng(0))
         assert (cache.misses, cache.hits) == (3, 0)
@@ -81,15 +81,15 @@ def test_a_run_from_the_cache_trains_exactly_as_a_live_run_then_reuses_the_cache
 
 def test_a_cache_of_another_backbone_or_without_a_frozen_backbone_is_refused(data, tmp_path):
     dataset = ClipDataset([read_scene(next(data.iterdir()))], CFG, 3)
-    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys)
+    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="reduced")
     with pytest.raises(InputError) as e:
-        FeatureCache(tmp_path / "cache", frozen_model(5), dataset.frame_keys)
+        FeatureCache(tmp_path / "cache", frozen_model(5), dataset.frame_keys, decode="reduced")
     assert str(e.value).startswith(f"{tmp_path / 'cache' / INFO_FILE}: fingerprint:")
     with pytest.raises(InputError, match="fingerprint"):
-        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys[:2])  # other frames
+        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys[:2], decode="reduced")  # other frames
     with pytest.raises(InputError, match="fingerprint: .*image decode"):
-        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="reduced")  # another decode
-    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="exact")  # what it was made with
+        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="exact")  # another decode
+    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="reduced")  # what it was made with
     init = tmp_path / "init.pt"
     save_checkpoint(init, frozen_model(), CFG)
     r = CliRunner().invoke(main, ["train", "--data", str(data), "--init", str(init), "--out", str(tmp_path / "o.pt"),
@@ -102,25 +102,26 @@ def test_a_cache_of_another_backbone_or_without_a_frozen_backbone_is_refused(dat
 def test_a_cache_of_another_autocast_is_refused_and_a_format_1_cache_is_read_by_either(data, tmp_path):
     dataset = ClipDataset([read_scene(next(data.iterdir()))], CFG, 3)
     info_path = tmp_path / "cache" / INFO_FILE
-    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, autocast=True)
+    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="exact", autocast=True)
     info = json.loads(info_path.read_text())
     assert (info["format"], info["autocast"]) == (CACHE_FORMAT, "bfloat16")
-    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, autocast=True)  # the same run reads it
+    # the same run reads it
+    FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="exact", autocast=True)
     with pytest.raises(InputError) as e:
-        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, autocast=False)
+        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="exact", autocast=False)
     assert str(e.value) == (f"{info_path}: autocast: the cache was filled under bfloat16, this run computes in "
                             "float32; pass --bf16 or use a new --feature-cache directory")
     with pytest.raises(InputError, match="fingerprint"):  # another backbone too: the fingerprint is the problem
-        FeatureCache(tmp_path / "cache", frozen_model(5), dataset.frame_keys, autocast=False)
+        FeatureCache(tmp_path / "cache", frozen_model(5), dataset.frame_keys, decode="exact", autocast=False)
     old = {k: v for k, v in info.items() if k != "autocast"}
     info_path.write_text(json.dumps(dict(old, format=CACHE_FORMAT_1)))
     for autocast in (True, False):
-        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, autocast=autocast)
+        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="exact", autocast=autocast)
     with pytest.raises(InputError, match="fingerprint"):
-        FeatureCache(tmp_path / "cache", frozen_model(5), dataset.frame_keys)
+        FeatureCache(tmp_path / "cache", frozen_model(5), dataset.frame_keys, decode="exact")
     info_path.write_text(json.dumps(old))  # /2 without autocast: not what startrack writes
     with pytest.raises(InputError) as e:
-        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys)
+        FeatureCache(tmp_path / "cache", frozen_model(0), dataset.frame_keys, decode="exact")
     assert (e.value.file, e.value.field) == (str(info_path), "autocast")
 
 

@@ -74,7 +74,7 @@ def dataset(scenes):
 def pristine(tmp_path_factory, model, dataset):
     """A cache with every frame of the one clip filled."""
     root = tmp_path_factory.mktemp("pristine") / "cache"
-    cache = FeatureCache(root, model, dataset.frame_keys, autocast=False)
+    cache = FeatureCache(root, model, dataset.frame_keys, decode=dataset.decode, autocast=False)
     for frame in dataset[0]:
         cache.features(frame.index, frame.images)
     assert sorted(p.name for p in root.iterdir()) == sorted(FILES)
@@ -94,7 +94,7 @@ def snapshot(root: Path) -> dict:
 
 def read_all(root: Path, model, dataset) -> FeatureCache:
     """Open the cache and read every frame it marks done, the way a run from the cache does."""
-    cache = FeatureCache(root, model, dataset.frame_keys, autocast=False)
+    cache = FeatureCache(root, model, dataset.frame_keys, decode=dataset.decode, autocast=False)
     for index in range(len(dataset.frame_keys)):
         if cache.has(index):
             cache.features(index, None)
@@ -206,9 +206,8 @@ def test_train_refuses_nan_features_of_a_frame_marked_done_before_writing_a_chec
     patch(root / "level0.bin", 6, NAN_BF16)
     init, out = tmp_path / "init.pt", tmp_path / "out.pt"
     save_checkpoint(init, model, SIX_CAMS)
-    # decode "exact": the decode the pristine cache was made with (FeatureCache's default)
-    options = TrainOptions(steps=1, seed=0, bf16=False, freeze=("backbone",), clip_len=3, feature_cache=str(root),
-                           decode="exact")
+    # the default decode on both sides: the pristine cache was made with the dataset's
+    options = TrainOptions(steps=1, seed=0, bf16=False, freeze=("backbone",), clip_len=3, feature_cache=str(root))
     before = snapshot(root)
     with pytest.raises(InputError) as e:
         train(data=scenes, out=out, init=str(init), options=options, progress=False)
