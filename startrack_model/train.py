@@ -487,6 +487,11 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
         if state is not None:
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
+            # The schedule is a function of --steps, which a resume may change (a longer run, or a cooldown
+            # branch): the next step takes the new schedule's rate, not the saved one (the same bits when unchanged).
+            for group, factor, base in zip(optimizer.param_groups, scheduler.lr_lambdas, scheduler.base_lrs):
+                group["lr"] = base * factor(scheduler.last_epoch)
+            scheduler._last_lr = [group["lr"] for group in optimizer.param_groups]
             rng.bit_generator.state = state["numpy_rng"][dist.rank]
             torch.set_rng_state(state["torch_rng"][dist.rank])
             if dist.device.type == "cuda" and state["cuda_rng"][dist.rank] is not None:

@@ -263,6 +263,33 @@ def test_a_one_process_torchrun_group_trains_exactly_as_no_group(data, tmp_path,
         assert torch.equal(value, b["model"][key]), key
 
 
+def test_a_resume_with_fewer_steps_is_a_cooldown_branch_on_the_schedules_tail(data, tmp_path, monkeypatch):
+    """A copy of a 40-step run's state after its first step, resumed with --steps 4: each of its 3 steps, the first
+    included, takes the rate of a 4-step schedule (ending at min_lr_ratio); the run itself is left near its peak."""
+    options = TrainOptions(steps=40, lr=1e-3, seed=1, bf16=False, warmup_steps=0, clip_len=1)
+    run = tmp_path / "run.pt"
+    assert train(data=data, out=run, config=SIX_CAMS, options=options, progress=False, time_budget=1e-9).step == 1
+    branch = tmp_path / "branch.pt"
+    branch.write_bytes(run.read_bytes())
+    seen = []
+    real = torch.optim.AdamW.step
+
+    def record(self, *args, **kwargs):
+        seen.append(self.param_groups[0]["lr"])
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", record)
+    assert train(data=data, out=branch, options=dataclasses.replace(options, steps=4), resume=True,
+                 progress=False).step == 4
+    monkeypatch.undo()
+    want = [1e-3 * train_module.lr_factor(s, steps=4, warmup=0, min_ratio=options.min_lr_ratio) for s in (1, 2, 3)]
+    assert seen == want
+    saved = read_checkpoint(branch)["train"]
+    assert saved["options"]["steps"] == 4 and saved["scheduler"]["_last_lr"] == [1e-3 * options.min_lr_ratio]
+    assert read_checkpoint(run)["train"]["scheduler"]["_last_lr"] == [
+        1e-3 * train_module.lr_factor(1, steps=40, warmup=0, min_ratio=options.min_lr_ratio)]
+
+
 def test_command_trains_resumes_and_refuses_bad_input(data, tmp_path):
     runner = CliRunner()
     torch.manual_seed(0)
