@@ -4,18 +4,26 @@ sub-cell offset, read from one FPN level. It belongs to the trainer, never to St
 
 from __future__ import annotations
 
+import io
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from runtime.core.atomic_io import write_bytes_atomic
 from runtime.core.errors import InputError
+from runtime.core.fields import key_field
 from runtime.core.geometry import normalize_points
-from startrack_model.checkpoint import read_checkpoint
+from runtime.tracking.model_config import ModelConfig
+from startrack_model.checkpoint import CHECKPOINT_FORMAT, check_meta, load_archive, read_checkpoint
 from startrack_model.denoising import REF_EPS
+from startrack_model.train_state import StateFields
 
 MIN_DEPTH = 0.5  # metres: centres nearer than this (or behind) the camera are not drawn
+AUX_HEAD_FORMAT = "startrack.aux-head/1"  # the head alone, to warm-start a run with it (save_aux_head)
+_HEAD_KEYS = frozenset({"format", "config", "aux_head", "meta"})
 
 
 class DenseAuxHead(nn.Module):
@@ -122,13 +130,66 @@ def heatmap_proposals(heat_logits: torch.Tensor, log_depth: torch.Tensor, offset
     return ref, top_score.astype(np.float32)
 
 
+def check_head_state(path, field: str, raw, cfg: ModelConfig) -> dict[str, torch.Tensor]:
+    """raw as the weights of the head of a model of cfg: exactly its keys, shapes and dtypes, finite; raises
+    InputError naming the file and field.<key>."""
+    with torch.device("meta"):  # shapes only
+        expected = DenseAuxHead(in_channels=cfg.embed_dims, num_classes=cfg.num_classes).state_dict()
+    f = StateFields(Path(path))
+    raw = f.keys(raw, field, frozenset(expected))
+    for name, ref in expected.items():
+        f.tensor(raw[name], f"{field}.{name}", ref.shape, ref.dtype)
+    return raw
+
+
+def save_aux_head(path, state: dict[str, torch.Tensor], cfg: ModelConfig, meta: dict) -> None:
+    """Write a startrack.aux-head/1 file atomically: the head's weights and the config of the model it was trained
+    with. Read back before it is written, so no file that read_aux_head refuses is ever made."""
+    obj = {"format": AUX_HEAD_FORMAT, "config": cfg.to_dict(),
+           "aux_head": {k: v.detach().cpu().clone() for k, v in state.items()}, "meta": dict(meta)}
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    check_meta(path, obj["meta"])
+    check_head_state(path, "aux_head", obj["aux_head"], cfg)
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def read_aux_head(path, cfg: ModelConfig | None = None) -> tuple[dict[str, torch.Tensor], ModelConfig, dict]:
+    """-> (weights, config of the model it was trained with, meta) of the head in a startrack.aux-head/1 file or
+    in the training state of a `startrack train --aux-weight > 0` checkpoint, validated field by field. With cfg,
+    the head must also fit that model (its embed_dims and num_classes). Raises InputError naming file and field."""
+    path = Path(path)
+    obj = load_archive(path, (AUX_HEAD_FORMAT, CHECKPOINT_FORMAT))
+    if obj["format"] == CHECKPOINT_FORMAT:
+        obj = read_checkpoint(path)
+        field, raw = "train.aux_head", obj.get("train", {}).get("aux_head")
+        if not raw:
+            raise InputError(path, field, "missing (a full training checkpoint of a run with --aux-weight > 0)")
+        head_cfg = obj["config"]
+    else:
+        missing = sorted(_HEAD_KEYS - set(obj))
+        if missing:
+            raise InputError(path, missing[0], "missing")
+        unknown = sorted(set(obj) - _HEAD_KEYS, key=str)  # a crafted pickle may hold non-str keys
+        if unknown:
+            raise InputError(path, key_field(unknown[0]), "unknown field")
+        check_meta(path, obj["meta"])
+        try:
+            head_cfg = ModelConfig.from_dict(obj["config"], source=str(path))
+        except (TypeError, ValueError) as e:
+            raise InputError(path, "config", f"invalid ({e})") from None
+        field, raw = "aux_head", obj["aux_head"]
+    if cfg is not None:
+        for name in ("embed_dims", "num_classes"):
+            if getattr(head_cfg, name) != getattr(cfg, name):
+                raise InputError(path, f"config.{name}", f"the head was trained for {getattr(head_cfg, name)}, "
+                                                         f"the model has {getattr(cfg, name)}")
+    return check_head_state(path, field, raw, head_cfg), head_cfg, obj["meta"]
+
+
 def load_aux_head(path) -> DenseAuxHead:
-    """The head kept in the training state of a `startrack train --aux-weight > 0` checkpoint, in eval mode."""
-    obj = read_checkpoint(path)
-    state = obj.get("train", {}).get("aux_head")
-    if not state:
-        raise InputError(path, "train.aux_head", "missing (a full training checkpoint of a run with --aux-weight > 0)")
-    cfg = obj["config"]
+    """The head of a head file or training checkpoint (read_aux_head), in eval mode."""
+    state, cfg, _ = read_aux_head(path)
     head = DenseAuxHead(in_channels=cfg.embed_dims, num_classes=cfg.num_classes)
     head.load_state_dict(state)
     return head.eval()

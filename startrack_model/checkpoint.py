@@ -101,10 +101,10 @@ def _check_meta(path: Path, value, field: str = "meta", depth: int = 0) -> None:
         raise InputError(path, field, f"expected a plain JSON-like value, got {type(value).__name__}")
 
 
-def read_checkpoint(path: str | Path, fmt: str = CHECKPOINT_FORMAT) -> dict:
-    """The validated checkpoint dict with "config" as a ModelConfig; raises InputError naming file and field.
-    Tensors are memory-mapped, so their bytes are only read once their shapes match what the config builds.
-    fmt: the format expected (HALF_FORMAT for a float16 copy)."""
+def load_archive(path: str | Path, formats: tuple[str, ...]) -> dict:
+    """The top-level mapping of a torch.save archive whose "format" is one of formats, read with weights_only=True
+    once its zip is known to be plain (_check_archive); tensors memory-mapped. Raises InputError naming the file
+    and the field; the rest of the mapping is the caller's to check."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file", "not found (expected a startrack checkpoint)")
@@ -115,17 +115,32 @@ def read_checkpoint(path: str | Path, fmt: str = CHECKPOINT_FORMAT) -> dict:
         raise InputError(path, "file", f"not a weights-only checkpoint ({type(e).__name__})") from None
     if not isinstance(obj, dict):
         raise InputError(path, "file", "not a weights-only checkpoint (expected a mapping at the top level)")
-    if obj.get("format") != fmt:
-        raise InputError(path, "format", f"expected {fmt!r}, got {obj.get('format')!r}")
+    if obj.get("format") not in formats:
+        expected = " or ".join(repr(f) for f in formats)
+        raise InputError(path, "format", f"expected {expected}, got {obj.get('format')!r}")
+    return obj
+
+
+def check_meta(path: str | Path, meta) -> None:
+    """meta as every startrack weights file holds it: a mapping of JSON-like values; raises InputError."""
+    if not isinstance(meta, dict):
+        raise InputError(path, "meta", "expected a mapping")
+    _check_meta(Path(path), meta)
+
+
+def read_checkpoint(path: str | Path, fmt: str = CHECKPOINT_FORMAT) -> dict:
+    """The validated checkpoint dict with "config" as a ModelConfig; raises InputError naming file and field.
+    Tensors are memory-mapped, so their bytes are only read once their shapes match what the config builds.
+    fmt: the format expected (HALF_FORMAT for a float16 copy)."""
+    path = Path(path)
+    obj = load_archive(path, (fmt,))
     missing = sorted(_KEYS - set(obj))
     if missing:
         raise InputError(path, missing[0], "missing")
     unknown = sorted(set(obj) - _KEYS - _OPTIONAL_KEYS, key=str)  # a crafted pickle may hold non-str keys
     if unknown:
         raise InputError(path, key_field(unknown[0]), "unknown field")
-    if not isinstance(obj["meta"], dict):
-        raise InputError(path, "meta", "expected a mapping")
-    _check_meta(path, obj["meta"])
+    check_meta(path, obj["meta"])
     try:
         cfg = ModelConfig.from_dict(obj["config"], source=str(path))
     except (TypeError, ValueError) as e:

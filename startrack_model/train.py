@@ -21,7 +21,7 @@ from runtime.core.errors import InputError
 from runtime.core.geometry import ego_motion, move_reference_points, object_motion, rigid_to_9d
 from runtime.core.progress import progressbar
 from runtime.tracking.model_config import ModelConfig
-from startrack_model.aux_head import DenseAuxHead, dense_aux_loss, dense_targets
+from startrack_model.aux_head import DenseAuxHead, dense_aux_loss, dense_targets, read_aux_head
 from startrack_model.builder import build_model
 from startrack_model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from startrack_model.clip_dataset import ClipDataset, ClipFrame, load_training_scenes
@@ -439,18 +439,23 @@ def _start(out: Path, config: ModelConfig | None, init: str | None, options: Tra
 
 def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: ModelConfig | None = None,
           init: str | None = None, resume: bool = False, progress: bool = True, device: str | None = None,
-          time_budget: float | None = None) -> TrainResult:
+          time_budget: float | None = None, init_aux_head: str | None = None) -> TrainResult:
     """Train `config` from scratch (or the checkpoint `init`, or continue `out` with resume) for options.steps
     steps on the clips of every scene under `data`; writes `out` every save_every steps and at the end. device:
     see setup_distributed. time_budget: seconds; the run ends (saved, resumable) after the first step that ends
-    past it."""
+    past it. init_aux_head: a head file (or training checkpoint) whose auxiliary head the run starts from, not a
+    fresh one (read_aux_head); needs options.aux_weight > 0 and no resume."""
     out = Path(out)
     scenes = load_training_scenes(data)  # bad --data fails before any model is built
     unknown = sorted(set(options.freeze) - set(FREEZE_GROUPS))
     if unknown:
         raise InputError("<command line>", "--freeze",
                          f"unknown group {unknown[0]!r}, expected {sorted(FREEZE_GROUPS)}")
+    if init_aux_head is not None and (resume or options.aux_weight <= 0):
+        raise InputError("<command line>", "--init-aux-head",
+                         "cannot be combined with --resume" if resume else "needs --aux-weight > 0")
     model, options, state = _start(out, config, init, options, resume)
+    head_state = read_aux_head(init_aux_head, model.config)[0] if init_aux_head is not None else None
     if options.feature_cache is not None and "backbone" not in options.freeze:
         raise InputError("<command line>", "--feature-cache", "needs --freeze backbone (cached features are fixed)")
     cfg = model.config
@@ -469,6 +474,8 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
             aux_head = DenseAuxHead(in_channels=cfg.embed_dims, num_classes=cfg.num_classes)
             if state is not None:
                 aux_head.load_state_dict(state["aux_head"])
+            elif head_state is not None:
+                aux_head.load_state_dict(head_state)
             aux_head.to(dist.device)
         model.to(dist.device)
         cache = None
@@ -562,8 +569,9 @@ def _loop(runner, clip_loss, dataset, sampler, optimizer, scheduler, rng, dist, 
             losses.append(stats["loss"])
             if shown is not None:
                 dn = f" dn {stats['dn']:.3f}" if options.dn_queries else ""
+                aux = f" aux {stats['aux']:.3f}" if options.aux_weight else ""
                 shown.update(1, f"step {step + 1} loss {stats['loss']:.3f} (cls {stats['cls']:.3f} "
-                                f"box {stats['box']:.3f}{dn}) |g| {grad_norm:.1f}")
+                                f"box {stats['box']:.3f}{dn}{aux}) |g| {grad_norm:.1f}")
             late = deadline is not None and _past(deadline, dist)
             if (step + 1) % options.save_every == 0 or step + 1 == options.steps or late:
                 _save(out, clip_loss, optimizer, scheduler, rng, dist, options, step + 1, stats, data)

@@ -19,6 +19,10 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
               help="Model preset (tiny, detr3d_r101 or mutr3d_r101) to train from scratch; default tiny, or that of "
                    "--init.")
 @click.option("--init", "init_ckpt", default=None, type=PATH, help="Start from this checkpoint's weights, not a fresh model.")
+@click.option("--init-aux-head", default=None, type=PATH,
+              help="Start the dense auxiliary head from this file (a head file such as "
+                   "artifacts/tiny.aux_head.pt, or a training checkpoint of a run with one), not a fresh one; "
+                   "needs --aux-weight > 0.")
 @click.option("--out", required=True, type=PATH, help="Checkpoint to write (.pt).")
 @click.option("--resume", is_flag=True,
               help="Continue the run saved in --out (its options; --steps may grow, --bf16 may change).")
@@ -65,7 +69,8 @@ FREEZE_CHOICES = ("backbone", "lmm", "track_embedding")  # startrack_model.train
 @click.option("--pretrain-lmm", is_flag=True,
               help="Instead of training: fit only the LMM of --init to its tracker's next-frame queries (paper IV-A).")
 @user_errors
-def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, resume: bool, steps: int,
+def train(data: str, config_name: str | None, init_ckpt: str | None, init_aux_head: str | None, out: str,
+          resume: bool, steps: int,
           lr: float | None, clip_len: int, seed: int, threads: int | None, bf16: bool | None,
           freeze: tuple[str, ...],
           save_every: int, aux_weight: float, snapshot_every: int, dn_queries: int, track_drop: float,
@@ -86,6 +91,8 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
               ("--batch", batch >= 1, f"must be >= 1, got {batch}"),
               ("--time-budget", time_budget is None or time_budget > 0, f"must be > 0, got {time_budget}"),
               ("--init", not (resume and init_ckpt), "cannot be combined with --resume"),
+              ("--init-aux-head", not (resume and init_aux_head), "cannot be combined with --resume"),
+              ("--init-aux-head", not init_aux_head or aux_weight > 0, "needs --aux-weight > 0"),
               ("--pretrain-lmm", not pretrain_lmm or (init_ckpt and not resume),
                "needs --init (a trained checkpoint) and no --resume")]
     for field, ok, problem in checks:
@@ -93,7 +100,8 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
             raise InputError("<command line>", field, problem)
     check_score_options(birth=birth, keep=keep)
     # --resume continues its own --out on purpose: the one output allowed to be an input.
-    check_output(out, "--out", inputs=[("--data", data), ("--init", init_ckpt)])
+    check_output(out, "--out",
+                 inputs=[("--data", data), ("--init", init_ckpt), ("--init-aux-head", init_aux_head)])
     cfg = preset(config_name) if config_name is not None else None
     from startrack_model.clip_dataset import load_training_scenes
 
@@ -120,7 +128,7 @@ def train(data: str, config_name: str | None, init_ckpt: str | None, out: str, r
                            dn_queries=dn_queries, p_drop=track_drop, feature_cache=feature_cache, batch=batch,
                            decode=decode, sampling=sampling)
     result = run_train(data=data, out=out, options=options, config=cfg, init=init_ckpt, resume=resume,
-                       device=device, time_budget=time_budget)
+                       device=device, time_budget=time_budget, init_aux_head=init_aux_head)
     if result.losses:
         click.echo(f"wrote {out}: step {result.step}, last loss {result.losses[-1]:.4f}")
     else:
