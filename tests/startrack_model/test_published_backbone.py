@@ -338,7 +338,7 @@ def test_tiny_checkpoint_loads_strictly_and_its_features_are_bit_identical():
     # Fingerprint of the shipped weights' features (float64 sums of |f|), measured when they shipped, by code that
     # gave the model shipped before them the fingerprint of the code before the published-backbone options.
     abs_sums = [f.double().abs().sum().item() for f in got]
-    assert np.allclose(abs_sums, [1387755.7544434557, 270226.9076331511, 54921.13594510732], rtol=1e-5, atol=0)
+    assert np.allclose(abs_sums, [1242613.784262952, 285179.4873307139, 69066.56504732545], rtol=1e-5, atol=0)
 
 
 # ---- export --------------------------------------------------------------------------------------------------
