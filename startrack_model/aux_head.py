@@ -14,10 +14,9 @@ from torch import nn
 
 from runtime.core.atomic_io import write_bytes_atomic
 from runtime.core.errors import InputError
-from runtime.core.fields import key_field
 from runtime.core.geometry import normalize_points
 from runtime.tracking.model_config import ModelConfig
-from startrack_model.checkpoint import CHECKPOINT_FORMAT, check_meta, load_archive, read_checkpoint
+from startrack_model.checkpoint import CHECKPOINT_FORMAT, check_header, check_meta, load_archive, read_checkpoint
 from startrack_model.denoising import REF_EPS
 from startrack_model.train_state import StateFields
 
@@ -167,17 +166,7 @@ def read_aux_head(path, cfg: ModelConfig | None = None) -> tuple[dict[str, torch
             raise InputError(path, field, "missing (a full training checkpoint of a run with --aux-weight > 0)")
         head_cfg = obj["config"]
     else:
-        missing = sorted(_HEAD_KEYS - set(obj))
-        if missing:
-            raise InputError(path, missing[0], "missing")
-        unknown = sorted(set(obj) - _HEAD_KEYS, key=str)  # a crafted pickle may hold non-str keys
-        if unknown:
-            raise InputError(path, key_field(unknown[0]), "unknown field")
-        check_meta(path, obj["meta"])
-        try:
-            head_cfg = ModelConfig.from_dict(obj["config"], source=str(path))
-        except (TypeError, ValueError) as e:
-            raise InputError(path, "config", f"invalid ({e})") from None
+        head_cfg = check_header(path, obj, _HEAD_KEYS)
         field, raw = "aux_head", obj["aux_head"]
     if cfg is not None:
         for name in ("embed_dims", "num_classes"):

@@ -128,23 +128,29 @@ def check_meta(path: str | Path, meta) -> None:
     _check_meta(Path(path), meta)
 
 
+def check_header(path: str | Path, obj: dict, required: frozenset, optional: frozenset = frozenset()) -> ModelConfig:
+    """The top level of a weights file (load_archive): every required key, none beyond required | optional, its
+    meta checked; -> its "config" as a ModelConfig. Raises InputError naming file and field."""
+    missing = sorted(required - set(obj))
+    if missing:
+        raise InputError(path, missing[0], "missing")
+    unknown = sorted(set(obj) - required - optional, key=str)  # a crafted pickle may hold non-str keys
+    if unknown:
+        raise InputError(path, key_field(unknown[0]), "unknown field")
+    check_meta(path, obj["meta"])
+    try:
+        return ModelConfig.from_dict(obj["config"], source=str(path))
+    except (TypeError, ValueError) as e:
+        raise InputError(path, "config", f"invalid ({e})") from None
+
+
 def read_checkpoint(path: str | Path, fmt: str = CHECKPOINT_FORMAT) -> dict:
     """The validated checkpoint dict with "config" as a ModelConfig; raises InputError naming file and field.
     Tensors are memory-mapped, so their bytes are only read once their shapes match what the config builds.
     fmt: the format expected (HALF_FORMAT for a float16 copy)."""
     path = Path(path)
     obj = load_archive(path, (fmt,))
-    missing = sorted(_KEYS - set(obj))
-    if missing:
-        raise InputError(path, missing[0], "missing")
-    unknown = sorted(set(obj) - _KEYS - _OPTIONAL_KEYS, key=str)  # a crafted pickle may hold non-str keys
-    if unknown:
-        raise InputError(path, key_field(unknown[0]), "unknown field")
-    check_meta(path, obj["meta"])
-    try:
-        cfg = ModelConfig.from_dict(obj["config"], source=str(path))
-    except (TypeError, ValueError) as e:
-        raise InputError(path, "config", f"invalid ({e})") from None
+    cfg = check_header(path, obj, _KEYS, _OPTIONAL_KEYS)
     state = obj["model"]
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
                                               for k, v in state.items()):
