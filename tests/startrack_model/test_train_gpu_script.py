@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_train_gpu_script_runs_at_toy_size_on_the_cpu(tmp_path):
     env = dict(os.environ, DEVICE="cpu", PRECISION="--no-bf16", SEEDS="11", SCENES="2", FRAMES="2", WIDTH="352",
-               HEIGHT="192", BATCH="2", BUDGET="1", JOBS="2", STEPS="3", WORK=str(tmp_path / "work"),
+               HEIGHT="192", BATCH="2", BUDGET="0.001", JOBS="2", STEPS="3", WORK=str(tmp_path / "work"),
                OMP_NUM_THREADS="1")
     r = subprocess.run(["bash", str(ROOT / "scripts" / "train_gpu.sh"), str(tmp_path / "out")], env=env,
                        capture_output=True, text=True, timeout=600)
