@@ -518,6 +518,10 @@ def train(*, data: str | Path, out: str | Path, options: TrainOptions, config: M
         set_train_mode(model, options.freeze)
         if progress and dist.main:  # said once everything is set up, so a refusal stays the only line
             click.echo(precision, err=True)
+            if dist.device.type == "cpu":  # the machine's too, so a --resume at torch's default says so
+                n = torch.get_num_threads()
+                click.echo(f"train: {n} CPU thread{'s' * (n != 1)} (--threads; a checkpoint does not keep it)",
+                           err=True)
         deadline = None if time_budget is None else time.monotonic() + time_budget
         step, losses = _loop(runner, clip_loss, dataset, sampler, optimizer, scheduler, rng, dist, out, options, start,
                              data, progress, deadline)

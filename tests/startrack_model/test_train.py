@@ -364,7 +364,8 @@ def test_the_precision_is_the_machines_unless_a_flag_names_it_also_on_resume(dat
     r = runner.invoke(main, ["train", "--data", str(data), "--init", str(tmp_path / "init.pt"), "--out", out,
                              "--threads", "1", "--steps", "1"])
     assert r.exit_code == 0, r.output
-    assert r.stderr.startswith(f"train: bfloat16 autocast {'on' if native else 'off'} ({why})\n")
+    assert r.stderr.startswith(f"train: bfloat16 autocast {'on' if native else 'off'} ({why})\n"
+                               "train: 1 CPU thread (--threads; a checkpoint does not keep it)\n")
     assert read_checkpoint(out)["train"]["options"]["bf16"] is native
     # Resumed on a machine of the other kind: its own precision, and a word that the run changed it.
     monkeypatch.setattr(train_module, "native_bf16", lambda device: (not native, "the other machine"))
@@ -373,9 +374,11 @@ def test_the_precision_is_the_machines_unless_a_flag_names_it_also_on_resume(dat
     assert r.stderr.startswith(f"train: bfloat16 autocast {'off' if native else 'on'} (the other machine); the run "
                                f"was saved with it {'on' if native else 'off'}\n")
     assert read_checkpoint(out)["train"]["options"]["bf16"] is (not native)
+    torch.set_num_threads(2)  # what torch's default is on a 2-core machine: a resume without --threads runs at it
     r = runner.invoke(main, ["train", "--data", str(data), "--out", out, "--resume", "--steps", "3", "--no-bf16"])
     assert r.exit_code == 0, r.output
-    assert r.stderr.startswith("train: bfloat16 autocast off (--no-bf16)")
+    assert r.stderr.startswith("train: bfloat16 autocast off (--no-bf16)\n"
+                               "train: 2 CPU threads (--threads; a checkpoint does not keep it)\n")
     assert read_checkpoint(out)["train"]["options"]["bf16"] is False
     assert read_checkpoint(out)["train"]["step"] == 3
 
