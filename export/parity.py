@@ -25,7 +25,7 @@ from runtime.tracking.suppression import duplicates, row_scores
 from runtime.tracking.thresholds import TrackerThresholds
 from runtime.tracking.tracker import Tracker
 
-PARITY_FORMAT = "startrack.parity/1"
+PARITY_FORMAT = "startrack.parity/2"  # /2: on_a_threshold in stepwise frames and first_divergence
 
 
 @dataclass(frozen=True)
@@ -268,6 +268,19 @@ def threshold_flips(track_ids: np.ndarray, eager_logits: np.ndarray, onnx_logits
     return out
 
 
+def on_a_threshold(eager_logits: np.ndarray, onnx_logits: np.ndarray, eager_rows: np.ndarray,
+                   onnx_rows: np.ndarray) -> bool:
+    """Whether every decoder row's score and bird's-eye centre agree within TRACK_TOLERANCES. A decision that
+    still differs then sits on a threshold (a score at birth or keep, two near-equal scores or a distance at
+    nms_radius), where two fp32 implementations within tolerance of each other may fall on either side."""
+    se, so = (row_scores(x)[0].astype(np.float64) for x in (eager_logits, onnx_logits))
+    ce, co = (np.asarray(x, np.float64)[:, :2] for x in (eager_rows, onnx_rows))
+    if se.shape != so.shape or ce.shape != co.shape:
+        return False
+    return bool(np.abs(se - so).max(initial=0.0) <= TRACK_TOLERANCES["score"]
+                and np.abs(ce - co).max(initial=0.0) <= TRACK_TOLERANCES["translation"])
+
+
 def _duplicate_flips(track_ids, eager_logits, onnx_logits, eager_boxes, onnx_boxes, num_queries: int,
                      th: TrackerThresholds) -> list[str]:
     """The rows that runtime.tracking.suppression.duplicates calls a duplicate in one decoder output and not in the
@@ -314,8 +327,10 @@ def stepwise(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: TrackerThres
                                         theirs["boxes"])
         per_frame.append({"frame": i, "token": frame.token, "tracks_in": int(len(track_ids)),
                           "emitted": len(eager_boxes), "ids": sorted((b["tracking_id"] for b in eager_boxes), key=int),
-                          "box_max_diff": max_box_diffs(eager_boxes, onnx_boxes), "problems": problems})
-    tracks_ok = not any(f["problems"] for f in per_frame) or not variant.judge_tracks
+                          "box_max_diff": max_box_diffs(eager_boxes, onnx_boxes), "problems": problems,
+                          "on_a_threshold": bool(problems) and on_a_threshold(out.logits, theirs["logits"], out.boxes,
+                                                                              theirs["boxes"])})
+    tracks_ok = not any(f["problems"] and not f["on_a_threshold"] for f in per_frame) or not variant.judge_tracks
     return {"graphs": comparer.summary(), "calls": comparer.rows, "frames": per_frame,
             "ok": all(s["ok"] for s in comparer.summary()) and tracks_ok}
 
@@ -357,16 +372,19 @@ def independent(eager_run: list[dict], onnx_run: list[dict], num_queries: int, t
             problems.append(f"track tables differ: eager ids {e['ids'].tolist()} misses {e['misses'].tolist()}, "
                             f"onnx ids {o['ids'].tolist()} misses {o['misses'].tolist()}")
         if problems and first is None:
+            same_in = np.array_equal(e["ids_in"], o["ids_in"])
             why = (threshold_flips(e["ids_in"], e["logits"], o["logits"], num_queries, thresholds, e["rows"], o["rows"])
-                   if np.array_equal(e["ids_in"], o["ids_in"]) else [])
+                   if same_in else [])
             first = {"frame": i, "token": e["token"], "problems": problems,
-                     "why": why or ["no threshold decision differs: the numbers drifted beyond tolerance"]}
+                     "why": why or ["no threshold decision differs: the numbers drifted beyond tolerance"],
+                     "on_a_threshold": bool(why) and on_a_threshold(e["logits"], o["logits"], e["rows"], o["rows"])}
         frames.append({"frame": i, "token": e["token"],
                        "eager_ids": sorted((b["tracking_id"] for b in e["boxes"]), key=int),
                        "onnx_ids": sorted((b["tracking_id"] for b in o["boxes"]), key=int),
                        "eager_tracks": e["ids"].tolist(), "onnx_tracks": o["ids"].tolist(),
                        "box_max_diff": max_box_diffs(e["boxes"], o["boxes"]), "problems": problems})
-    return {"frames": frames, "first_divergence": first, "ok": first is None}
+    # Parted on a threshold, the loops track different objects from then on: what follows is not compared.
+    return {"frames": frames, "first_divergence": first, "ok": first is None or first["on_a_threshold"]}
 
 
 def parity_report(eager: Graphs, onnx: Graphs, scene: Scene, thresholds: TrackerThresholds,

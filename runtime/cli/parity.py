@@ -26,6 +26,8 @@ from runtime.core.progress import progressbar
 from runtime.scenes.reader import read_scene
 from runtime.tracking.graphs import GRAPH_NAMES
 
+ON_A_THRESHOLD = "every decoder row within the track tolerances of score and position, not a failure"
+
 _HELP = """Compare the eager model with the ONNX graphs over a scene, two ways (an int8
 artifact: the fp32 ONNX graphs of the same checkpoint with the int8 ones, below).
 
@@ -35,6 +37,9 @@ stepwise: the eager tracker drives; at every frame each ONNX graph gets the eage
   tracks the frame would emit from the ONNX decoder output are compared too.
 independent: the eager and the ONNX tracker loops run on their own; the first frame
   where they part ways is reported with the threshold decision that flipped.
+A decision that differs while every decoder row's score and bird's-eye centre agree
+within the track tolerances below sits on a threshold: it is reported, not failed
+(two fp32 implementations within tolerance may fall on either side of it).
 
 \b
 Measures: max_abs = max|onnx - eager|, max_rel = max_abs / max|eager| (relative to the
@@ -159,13 +164,16 @@ def parity(ckpt: str | None, onnx_dir: str, reference_dir: str | None, scene_dir
     line = f"stepwise tracks: {len(scene.frames) - len(step_bad)}/{len(scene.frames)} frames identical"
     if step_bad:
         line += f"; first difference at frame {step_bad[0]['frame']}: {'; '.join(step_bad[0]['problems'][:3])}"
+        edge = sum(f["on_a_threshold"] for f in step_bad)
+        line += f" ({edge} of the {len(step_bad)} on a threshold: {ON_A_THRESHOLD})" if edge else ""
     click.echo(line)
     first = result["independent"]["first_divergence"]
     if first is None:
         click.echo(f"independent loops: identical ids on all {len(scene.frames)} frames, boxes within tolerance")
     else:
         click.echo(f"independent loops part ways at frame {first['frame']} ({first['token']}): "
-                   f"{first['problems'][0]}; why: {'; '.join(first['why'][:3])}")
+                   f"{first['problems'][0]}; why: {'; '.join(first['why'][:3])}"
+                   + (f" (on a threshold: {ON_A_THRESHOLD}; not compared after it)" if first["on_a_threshold"] else ""))
     if report:
         write_json_atomic(report, _plain(result), indent=1)
         click.echo(f"report written to {report}", err=True)

@@ -123,7 +123,7 @@ def test_independent_run_names_the_frame_track_and_threshold_where_the_loops_par
     assert [f["onnx_ids"] for f in result["frames"]] == [["0"], ["0"], [], ["0"], ["0"]]
     assert result["first_divergence"] == {
         "frame": 2, "token": "f2", "problems": ["emitted ids differ: eager only ['0'], onnx only []"],
-        "why": ["track 0 score eager 0.3600 vs onnx 0.3400 across keep=0.35"]}
+        "why": ["track 0 score eager 0.3600 vs onnx 0.3400 across keep=0.35"], "on_a_threshold": False}
     assert result["ok"] is False
 
 
@@ -135,6 +135,28 @@ def test_stepwise_flags_the_decoder_and_the_flipped_track_on_identical_inputs(sm
         [], [], ["emitted ids differ: eager only ['0'], onnx only []",
                  "track 0 score eager 0.3600 vs onnx 0.3400 across keep=0.35"], [], []]
     assert result["ok"] is False
+
+
+@pytest.mark.parametrize("eager_score, onnx_score, on_edge", [
+    (0.3502, 0.3498, True),   # 4e-4 apart: within the emitted score tolerance (1e-3), so on the threshold
+    (0.3520, 0.3480, False),  # 4e-3 apart: the decoders disagree beyond it
+])
+def test_a_flip_within_the_track_tolerances_is_on_a_threshold_not_a_failure(small_scene, eager_score, onnx_score,
+                                                                           on_edge):
+    th = TrackerThresholds()  # keep 0.35
+    eager_scores = [(0.5, 0.0), (0.1, 0.36), (0.1, eager_score), (0.1, 0.36), (0.1, 0.36)]
+    onnx_scores = [(0.5, 0.0), (0.1, 0.36), (0.1, onnx_score), (0.1, 0.36), (0.1, 0.36)]
+    result = independent(run_loop(ScriptedScores(eager_scores), small_scene, th),
+                         run_loop(ScriptedScores(onnx_scores), small_scene, th), num_queries=1, thresholds=th)
+    assert result["first_divergence"]["frame"] == 2
+    assert result["first_divergence"]["why"] == [
+        f"track 0 score eager {eager_score:.4f} vs onnx {onnx_score:.4f} across keep=0.35"]
+    assert result["first_divergence"]["on_a_threshold"] is on_edge and result["ok"] is on_edge
+    step = stepwise(ScriptedScores(eager_scores), ScriptedScores(onnx_scores), small_scene, th)
+    # logit(0.3502) - logit(0.3498) is 1.8e-3, inside the decoder's 5e-3; 4e-3 apart in score is 1.8e-2, outside
+    assert all(s["ok"] for s in step["graphs"]) is on_edge
+    assert [bool(f["problems"]) for f in step["frames"]] == [False, False, True, False, False]
+    assert step["frames"][2]["on_a_threshold"] is on_edge and step["ok"] is on_edge
 
 
 class ScriptedDetectionAt(ScriptedScores):
