@@ -272,11 +272,11 @@ def on_a_threshold(eager_logits: np.ndarray, onnx_logits: np.ndarray, eager_rows
                    onnx_rows: np.ndarray) -> bool:
     """Whether every decoder row's score and bird's-eye centre agree within TRACK_TOLERANCES. A decision that
     still differs then sits on a threshold (a score at birth or keep, two near-equal scores or a distance at
-    nms_radius), where two fp32 implementations within tolerance of each other may fall on either side."""
+    nms_radius), where two fp32 implementations within tolerance of each other may fall on either side. Both
+    outputs come from the same track table (stepwise: the same inputs; independent: only with the same ids in),
+    so their rows match one to one."""
     se, so = (row_scores(x)[0].astype(np.float64) for x in (eager_logits, onnx_logits))
     ce, co = (np.asarray(x, np.float64)[:, :2] for x in (eager_rows, onnx_rows))
-    if se.shape != so.shape or ce.shape != co.shape:
-        return False
     return bool(np.abs(se - so).max(initial=0.0) <= TRACK_TOLERANCES["score"]
                 and np.abs(ce - co).max(initial=0.0) <= TRACK_TOLERANCES["translation"])
 
@@ -372,9 +372,8 @@ def independent(eager_run: list[dict], onnx_run: list[dict], num_queries: int, t
             problems.append(f"track tables differ: eager ids {e['ids'].tolist()} misses {e['misses'].tolist()}, "
                             f"onnx ids {o['ids'].tolist()} misses {o['misses'].tolist()}")
         if problems and first is None:
-            same_in = np.array_equal(e["ids_in"], o["ids_in"])
             why = (threshold_flips(e["ids_in"], e["logits"], o["logits"], num_queries, thresholds, e["rows"], o["rows"])
-                   if same_in else [])
+                   if np.array_equal(e["ids_in"], o["ids_in"]) else [])
             first = {"frame": i, "token": e["token"], "problems": problems,
                      "why": why or ["no threshold decision differs: the numbers drifted beyond tolerance"],
                      "on_a_threshold": bool(why) and on_a_threshold(e["logits"], o["logits"], e["rows"], o["rows"])}

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import click
 
-from runtime.cli.options import PATH, user_errors
+from runtime.cli.options import PATH, parse_thresholds, user_errors
 from runtime.core.atomic_io import atomic_path, check_output, write_json_atomic
 from runtime.core.errors import InputError
 
@@ -95,13 +95,13 @@ def main(curve: str, png: str, scores: str | None, series: str | None, offset: i
     if scores is not None:
         if not series or not setting:
             raise InputError("<command line>", "--add", "needs --series and --setting")
-        try:
-            values = tuple(float(v) for v in setting.split("/"))
-        except ValueError:
-            values = ()
-        if len(values) != 4:
+        if setting.count("/") != 3:
             raise InputError("<command line>", "--setting", f"must be birth/keep/nms_radius/scale, got {setting!r}")
-        points += score_points(scores, series, offset, values, at)
+        try:
+            th = parse_thresholds(setting, "--setting")
+        except click.BadParameter as e:
+            raise InputError("<command line>", "--setting", e.message) from None
+        points += score_points(scores, series, offset, (th.birth, th.keep, th.nms_radius, th.score_range_scale), at)
         write_json_atomic(curve, points, indent=1, field="CURVE")
     draw(points, Path(png))
     click.echo(f"wrote {png}: {len(points)} points", err=True)

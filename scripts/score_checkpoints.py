@@ -26,7 +26,7 @@ import click
 import numpy as np
 import torch
 
-from runtime.cli.options import decode_option
+from runtime.cli.options import decode_option, parse_thresholds
 from runtime.core.atomic_io import write_json_atomic
 from runtime.evaluation.metrics import TABLE_COLUMNS, evaluate
 from runtime.evaluation.submission import write_submission
@@ -117,20 +117,6 @@ def score(ckpt: Path, scenes: list, thresholds: list[TrackerThresholds], tmp: Pa
                    + (f" proposals {proposals[1]}/{proposals[2]}" if proposals else "") + ": "
                    + " ".join(f"{k} {row[k]}" for k in ("amota", "recall", "mota", "ids")), err=True)
     return rows
-
-
-def parse_thresholds(text: str) -> TrackerThresholds:
-    """"birth/keep", "birth/keep/nms_radius" or "birth/keep/nms_radius/score_range_scale" -> TrackerThresholds
-    (its own checks)."""
-    parts = text.split("/")
-    if len(parts) not in (2, 3, 4):
-        raise click.BadParameter(f"expected birth/keep[/nms_radius[/score_range_scale]], got {text!r}")
-    names = ("birth", "keep", "nms_radius", "score_range_scale")[:len(parts)]
-    try:
-        values = {n: float(v) for n, v in zip(names, parts)}
-    except ValueError:
-        raise click.BadParameter(f"expected numbers, got {text!r}") from None
-    return TrackerThresholds.from_dict(values, "--thresholds")
 
 
 def _num(x):

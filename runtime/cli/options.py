@@ -68,6 +68,22 @@ def decode_option(fn):
                              "infer with the same.")(fn)
 
 
+def parse_thresholds(text: str, option: str = "--thresholds"):
+    """"birth/keep", "birth/keep/nms_radius" or "birth/keep/nms_radius/score_range_scale" -> TrackerThresholds
+    (its own checks, naming `option`)."""
+    from runtime.tracking.thresholds import TrackerThresholds
+
+    parts = text.split("/")
+    if len(parts) not in (2, 3, 4):
+        raise click.BadParameter(f"expected birth/keep[/nms_radius[/score_range_scale]], got {text!r}")
+    names = ("birth", "keep", "nms_radius", "score_range_scale")[:len(parts)]
+    try:
+        values = {n: float(v) for n, v in zip(names, parts)}
+    except ValueError:
+        raise click.BadParameter(f"expected numbers, got {text!r}") from None
+    return TrackerThresholds.from_dict(values, option)
+
+
 def check_score_options(**options) -> None:
     """Tracker thresholds given on the command line: --birth and --keep are scores in [0, 1], --max-misses
     an integer >= 1, --nms-radius metres in [0, 100] and --score-range-scale metres in [0, 10000] (None: not
